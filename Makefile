@@ -1,0 +1,39 @@
+# Two commands do all the set-up on a fresh Debian machine (as root): `make demo` and `make test`.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: demo test lint format clean system-deps
+
+$(STAMP): pyproject.toml requirements.lock
+	@$(MAKE) --no-print-directory system-deps
+	$(PYTHON) -m venv $(VENV) || { apt-get update -qq && apt-get install -y -qq python3-venv python3-pip && $(PYTHON) -m venv $(VENV); }
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -c requirements.lock -e '.[dev]'
+	touch $(STAMP)
+
+# Mitsuba's llvm variant needs a libLLVM that drjit accepts (Debian's libllvm19); without one the
+# reference falls back to the scalar variant, so a failed install here is not fatal.
+system-deps:
+	@if command -v apt-get >/dev/null 2>&1 && ! ls /usr/lib/*/libLLVM-19.so* >/dev/null 2>&1; then \
+		(apt-get update -qq && apt-get install -y -qq libllvm19) >/dev/null 2>&1 \
+			|| echo "note: libllvm19 could not be installed; Mitsuba will use scalar_rgb"; \
+	fi
+
+demo: $(STAMP)
+	$(BIN)/ivrom compare
+
+test: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/python -m pytest -q
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+format: $(STAMP)
+	$(BIN)/ruff format .
+
+clean:
+	rm -rf $(VENV) results .pytest_cache .ruff_cache

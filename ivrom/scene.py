@@ -1,0 +1,457 @@
+"""The scene format both renderers read: TOML in, frozen dataclasses out.
+
+Config is parsed here, at the edge; everything downstream takes a :class:`Scene`. Unknown tables
+or keys, wrong types and impossible values raise :class:`~ivrom.errors.InputError` naming the key.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import tomllib
+from collections.abc import Iterable
+from dataclasses import asdict, dataclass, fields, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import tomli_w
+
+from ivrom.errors import InputError
+from ivrom.frames import VolumeGeometry, make_view, view_direction
+
+__all__ = [
+    "Camera",
+    "IvromSettings",
+    "Light",
+    "Phase",
+    "Scene",
+    "Transfer",
+    "VolumeSpec",
+    "builtin_scenes",
+    "load_scene",
+    "parse_override",
+    "scene_from_dict",
+]
+
+_MAX_PIXELS_PER_AXIS = 16384
+
+
+@dataclass(frozen=True)
+class VolumeSpec:
+    """``[volume]``: where the scalar field comes from.
+
+    ``source`` is a built-in generator name or a path (resolved against ``base_dir``, the folder
+    of the scene file); ``shape`` ``[z, y, x]`` applies to generators only; ``spacing`` is
+    ``[z, y, x]`` in world units per voxel.
+    """
+
+    source: str = "phantom"
+    shape: tuple[int, int, int] = (64, 64, 64)
+    spacing: tuple[float, float, float] = (1.0, 1.0, 1.0)
+
+
+@dataclass(frozen=True)
+class Transfer:
+    """``[transfer]``: piecewise-linear classification in the scalar value.
+
+    ``sigma_t`` in 1 / world unit; ``albedo`` linear sRGB in [0, 1]; IVROM's indirect attenuation
+    is ``sigma_i = sigma_i_ratio * sigma_t`` (the paper's τ_i).
+    """
+
+    values: tuple[float, ...] = (0.0, 0.3, 1.0)
+    sigma_t: tuple[float, ...] = (0.0, 0.5, 2.0)
+    albedo: tuple[tuple[float, float, float], ...] = (
+        (0.0, 0.0, 0.0),
+        (0.9, 0.6, 0.5),
+        (1.0, 1.0, 1.0),
+    )
+    sigma_i_ratio: float = 0.5
+
+
+@dataclass(frozen=True)
+class Light:
+    """``[light]``: one directional light; ``direction`` is the unit *travel* direction."""
+
+    direction: tuple[float, float, float] = (0.0, 0.0, -1.0)
+    irradiance: tuple[float, float, float] = (1.0, 1.0, 1.0)
+
+
+@dataclass(frozen=True)
+class Camera:
+    """``[camera]``: orthographic; ``direction`` (ray travel) overrides the paper's angles."""
+
+    alpha_deg: float = 0.0
+    beta_deg: float = 0.0
+    direction: tuple[float, float, float] | None = None
+    width: int = 128
+    height: int = 128
+    extent: float = 0.0
+
+
+@dataclass(frozen=True)
+class Phase:
+    """``[phase]``: ``isotropic`` or Henyey–Greenstein ``hg`` with asymmetry ``g``."""
+
+    type: str = "isotropic"
+    g: float = 0.0
+
+
+@dataclass(frozen=True)
+class IvromSettings:
+    """``[ivrom]``: the optical model's parameters and the Shear-Warp's quality knobs.
+
+    Attributes
+    ----------
+    w_direct, w_indirect : float
+        Factors on ``w_D ∝ |∇v| / max|∇v|`` and ``w_I ∝ v / max v`` (DESIGN.md §6); 0 turns the
+        surface or the indirect scattering off.
+    specular_exponent : float
+        ``n`` of eq. (8).
+    light_mode : str
+        ``interleaved`` (per-slice light buffer), ``volume`` (light volume along the light's own
+        principal axis) or ``auto``.
+    shadow : str
+        ``exact``: the light's attenuation integrated inside each slab (DESIGN.md §2);
+        ``paper``: eq. (16) as printed, lighting the slab with the light before it.
+    indirect_post : bool
+        Eq. (20) as printed multiplies by both ``I_post`` and ``I_a``; ``False`` drops ``I_post``.
+    sample_spacing : float
+        Distance between samples along the principal axis, in voxels (1 = one per slice).
+    early_termination : float
+        A ray stops once its transmittance falls below this; the light it then misses is at most
+        this fraction of what an opaque emitter of the brightest colour would give.
+    """
+
+    w_direct: float = 1.0
+    w_indirect: float = 1.0
+    specular_exponent: float = 20.0
+    light_mode: str = "auto"
+    shadow: str = "exact"
+    indirect_post: bool = True
+    sample_spacing: float = 1.0
+    early_termination: float = 1e-5
+
+
+@dataclass(frozen=True)
+class Scene:
+    """A whole scene: the medium, its classification, light, camera, phase and IVROM settings."""
+
+    volume: VolumeSpec = VolumeSpec()
+    transfer: Transfer = Transfer()
+    light: Light = Light()
+    camera: Camera = Camera()
+    phase: Phase = Phase()
+    ivrom: IvromSettings = IvromSettings()
+    name: str = "scene"
+    base_dir: str = "."
+
+    # -- derived -----------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        """The scene's tables as plain TOML-ready data (no ``name`` or ``base_dir``)."""
+        out: dict[str, Any] = {}
+        for table in _TABLES:
+            data = asdict(getattr(self, table))
+            out[table] = {k: _plain(v) for k, v in data.items() if v is not None}
+        return out
+
+    def to_toml(self) -> str:
+        """The full scene as TOML, every key spelled out, loadable by :func:`load_scene`."""
+        return tomli_w.dumps(self.to_dict())
+
+    def content_hash(self) -> str:
+        """SHA-256 (hex, 16 chars) of the canonical TOML plus the volume file's bytes, if any."""
+        h = hashlib.sha256(self.to_toml().encode())
+        path = self.volume_path()
+        if path is not None:
+            h.update(_file_digest(path).encode())
+        return h.hexdigest()[:16]
+
+    def volume_path(self) -> Path | None:
+        """The volume file, or ``None`` for a built-in generator."""
+        from ivrom.volume import GENERATORS
+
+        if self.volume.source in GENERATORS:
+            return None
+        p = Path(self.volume.source).expanduser()
+        if not p.is_absolute():
+            candidate = Path(self.base_dir) / p
+            p = candidate if candidate.exists() or not p.exists() else p
+        return p
+
+    @property
+    def light_direction(self) -> np.ndarray:
+        """Unit travel direction of the light, world ``(x, y, z)``."""
+        d = np.asarray(self.light.direction, dtype=float)
+        return d / np.linalg.norm(d)
+
+    @property
+    def view_direction(self) -> np.ndarray:
+        """Unit direction the camera rays travel, world ``(x, y, z)``."""
+        if self.camera.direction is not None:
+            d = np.asarray(self.camera.direction, dtype=float)
+            return d / np.linalg.norm(d)
+        return view_direction(self.camera.alpha_deg, self.camera.beta_deg)
+
+    def geometry(self, shape_zyx: tuple[int, int, int] | None = None) -> VolumeGeometry:
+        """Box geometry for a volume of ``shape_zyx`` (default: the generator's shape)."""
+        shape = tuple(shape_zyx) if shape_zyx is not None else self.volume.shape
+        return VolumeGeometry(shape_zyx=shape, spacing_zyx=self.volume.spacing)
+
+    def view(self, geometry: VolumeGeometry):
+        """The camera's :class:`~ivrom.frames.View`; extent 0 means the bounding-sphere diameter."""
+        extent = self.camera.extent if self.camera.extent > 0 else 2.0 * geometry.radius
+        return make_view(self.view_direction, self.camera.width, self.camera.height, extent)
+
+    def with_overrides(self, overrides: Iterable[str]) -> Scene:
+        """A copy with ``KEY=VALUE`` overrides applied (dotted TOML keys)."""
+        raw = self.to_dict()
+        for item in overrides:
+            _apply_override(raw, item)
+        return scene_from_dict(raw, name=self.name, base_dir=self.base_dir)
+
+    def replace(self, **tables: Any) -> Scene:
+        """``dataclasses.replace`` on tables, e.g. ``scene.replace(ivrom=...)``."""
+        return replace(self, **tables)
+
+
+_TABLES: dict[str, type] = {
+    "volume": VolumeSpec,
+    "transfer": Transfer,
+    "light": Light,
+    "camera": Camera,
+    "phase": Phase,
+    "ivrom": IvromSettings,
+}
+
+_CHOICES = {
+    ("phase", "type"): ("isotropic", "hg"),
+    ("ivrom", "light_mode"): ("auto", "interleaved", "volume"),
+    ("ivrom", "shadow"): ("exact", "paper"),
+}
+
+
+def _plain(v: Any) -> Any:
+    if isinstance(v, tuple):
+        return [_plain(x) for x in v]
+    return v
+
+
+def _file_digest(path: Path) -> str:
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+    except OSError as e:
+        raise InputError(f"volume file {path}: {e.strerror or e}") from None
+    return h.hexdigest()
+
+
+# -- parsing -------------------------------------------------------------------------------------
+def _number(key: str, v: Any) -> float:
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise InputError(f"scene: {key} must be a number, got {v!r}")
+    if not math.isfinite(v):
+        raise InputError(f"scene: {key} must be finite, got {v!r}")
+    return float(v)
+
+
+def _integer(key: str, v: Any) -> int:
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise InputError(f"scene: {key} must be an integer, got {v!r}")
+    return int(v)
+
+
+def _vector(key: str, v: Any, n: int | None) -> tuple[float, ...]:
+    if not isinstance(v, list | tuple):
+        raise InputError(f"scene: {key} must be a list of numbers, got {v!r}")
+    if n is not None and len(v) != n:
+        raise InputError(f"scene: {key} must have {n} entries, got {len(v)}")
+    return tuple(_number(f"{key}[{i}]", x) for i, x in enumerate(v))
+
+
+def _convert(table: str, key: str, default: Any, v: Any) -> Any:
+    name = f"{table}.{key}"
+    if (table, key) == ("camera", "direction"):
+        return _vector(name, v, 3)
+    if (table, key) == ("transfer", "albedo"):
+        if not isinstance(v, list | tuple):
+            raise InputError(f"scene: {name} must be a list of [r, g, b] triples")
+        return tuple(_vector(f"{name}[{i}]", x, 3) for i, x in enumerate(v))
+    if isinstance(default, bool):
+        if not isinstance(v, bool):
+            raise InputError(f"scene: {name} must be true or false, got {v!r}")
+        return v
+    if isinstance(default, str):
+        if not isinstance(v, str):
+            raise InputError(f"scene: {name} must be a string, got {v!r}")
+        choices = _CHOICES.get((table, key))
+        if choices and v not in choices:
+            raise InputError(f"scene: {name} must be one of {', '.join(choices)}, got {v!r}")
+        return v
+    if isinstance(default, int):
+        return _integer(name, v)
+    if isinstance(default, float):
+        return _number(name, v)
+    if isinstance(default, tuple):
+        n = None if table == "transfer" else len(default)
+        if isinstance(default[0], int) and not isinstance(default[0], bool):
+            if not isinstance(v, list | tuple) or (n is not None and len(v) != n):
+                raise InputError(f"scene: {name} must be a list of {n} integers, got {v!r}")
+            return tuple(_integer(f"{name}[{i}]", x) for i, x in enumerate(v))
+        return _vector(name, v, n)
+    raise AssertionError(f"no converter for {name}")  # pragma: no cover
+
+
+def _build_table(table: str, raw: Any) -> Any:
+    cls = _TABLES[table]
+    if not isinstance(raw, dict):
+        raise InputError(f"scene: [{table}] must be a table")
+    defaults = cls()
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(raw) - known)
+    if unknown:
+        raise InputError(f"scene: unknown key {table}.{unknown[0]}")
+    values = {}
+    for f in fields(cls):
+        if f.name in raw:
+            values[f.name] = _convert(table, f.name, getattr(defaults, f.name), raw[f.name])
+    return cls(**values)
+
+
+def _validate(s: Scene) -> None:
+    v = s.volume
+    if any(n <= 0 for n in v.shape):
+        raise InputError(f"scene: volume.shape must be positive, got {list(v.shape)}")
+    if any(d <= 0 for d in v.spacing):
+        raise InputError(f"scene: volume.spacing must be positive, got {list(v.spacing)}")
+    t = s.transfer
+    n = len(t.values)
+    if n < 1:
+        raise InputError("scene: transfer.values needs at least one control point")
+    if any(b <= a for a, b in zip(t.values, t.values[1:], strict=False)):
+        raise InputError("scene: transfer.values must be strictly ascending")
+    for key in ("sigma_t", "albedo"):
+        if len(getattr(t, key)) != n:
+            raise InputError(
+                f"scene: transfer.{key} must have one entry per value ({n}), "
+                f"got {len(getattr(t, key))}"
+            )
+    if any(x < 0 for x in t.sigma_t):
+        raise InputError("scene: transfer.sigma_t must be non-negative")
+    if any(c < 0 or c > 1 for rgb in t.albedo for c in rgb):
+        raise InputError("scene: transfer.albedo must lie in [0, 1]")
+    if t.sigma_i_ratio < 0:
+        raise InputError("scene: transfer.sigma_i_ratio must be non-negative")
+    if np.linalg.norm(s.light.direction) == 0:
+        raise InputError("scene: light.direction must not be zero")
+    if any(x < 0 for x in s.light.irradiance):
+        raise InputError("scene: light.irradiance must be non-negative")
+    c = s.camera
+    if c.direction is not None and np.linalg.norm(c.direction) == 0:
+        raise InputError("scene: camera.direction must not be zero")
+    for key in ("width", "height"):
+        if not 0 < getattr(c, key) <= _MAX_PIXELS_PER_AXIS:
+            raise InputError(f"scene: camera.{key} must be in 1..{_MAX_PIXELS_PER_AXIS}")
+    if c.extent < 0:
+        raise InputError("scene: camera.extent must be non-negative (0 = bounding sphere)")
+    if not -1.0 < s.phase.g < 1.0:
+        raise InputError("scene: phase.g must lie in (-1, 1)")
+    iv = s.ivrom
+    for key in ("w_direct", "w_indirect", "specular_exponent"):
+        if getattr(iv, key) < 0:
+            raise InputError(f"scene: ivrom.{key} must be non-negative")
+    if not 0.0 < iv.sample_spacing <= 4.0:
+        raise InputError("scene: ivrom.sample_spacing must be in (0, 4] voxels")
+    if not 0.0 <= iv.early_termination < 1.0:
+        raise InputError("scene: ivrom.early_termination must be in [0, 1)")
+
+
+def scene_from_dict(raw: dict[str, Any], *, name: str = "scene", base_dir: str = ".") -> Scene:
+    """Validate parsed TOML and build a :class:`Scene`."""
+    unknown = sorted(set(raw) - set(_TABLES))
+    if unknown:
+        raise InputError(f"scene: unknown table [{unknown[0]}]")
+    tables = {t: _build_table(t, raw.get(t, {})) for t in _TABLES}
+    scene = Scene(**tables, name=name, base_dir=base_dir)
+    _validate(scene)
+    return scene
+
+
+def parse_override(item: str) -> tuple[list[str], Any]:
+    """``"ivrom.w_direct=0"`` → ``(["ivrom", "w_direct"], 0)``; values in TOML syntax, a bare
+    word is a string."""
+    if "=" not in item:
+        raise InputError(f"--set {item!r}: expected KEY=VALUE")
+    key, value = item.split("=", 1)
+    path = [p.strip() for p in key.strip().split(".")]
+    if len(path) != 2 or not all(path):
+        raise InputError(f"--set {item!r}: KEY must be TABLE.KEY, e.g. ivrom.w_direct")
+    try:
+        parsed = tomllib.loads(f"v = {value.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        parsed = value.strip()
+    return path, parsed
+
+
+def _apply_override(raw: dict[str, Any], item: str) -> None:
+    (table, key), value = parse_override(item)
+    if table not in _TABLES:
+        raise InputError(f"--set {item!r}: unknown table [{table}]")
+    if key not in {f.name for f in fields(_TABLES[table])}:
+        raise InputError(f"--set {item!r}: unknown key {table}.{key}")
+    raw.setdefault(table, {})[key] = value
+
+
+def builtin_scenes() -> dict[str, str]:
+    """Built-in scene names → their one-line descriptions (the TOML's first comment)."""
+    out = {}
+    for entry in sorted(resources.files("ivrom.scenes").iterdir(), key=lambda p: p.name):
+        if entry.name.endswith(".toml"):
+            first = entry.read_text().splitlines()[0].lstrip("# ").strip()
+            out[entry.name.removesuffix(".toml")] = first
+    return out
+
+
+def load_scene(name_or_path: str | Path, overrides: Iterable[str] = ()) -> Scene:
+    """Load a built-in scene by name or a scene TOML by path, then apply ``--set`` overrides.
+
+    Parameters
+    ----------
+    name_or_path : str or Path
+        ``phantom``, ``slab``, ``hollow`` (see :func:`builtin_scenes`) or a ``.toml`` file.
+    overrides : iterable of str
+        ``TABLE.KEY=VALUE`` items, values in TOML syntax.
+
+    Raises
+    ------
+    InputError
+        Unknown name, unreadable file, malformed TOML or an invalid scene.
+    """
+    name_or_path = str(name_or_path)
+    if name_or_path in builtin_scenes():
+        text = (resources.files("ivrom.scenes") / f"{name_or_path}.toml").read_text()
+        name, base_dir, where = name_or_path, ".", f"built-in scene {name_or_path}"
+    else:
+        path = Path(name_or_path)
+        if not path.suffix == ".toml" and not path.exists():
+            known = ", ".join(builtin_scenes())
+            raise InputError(f"unknown scene {name_or_path!r} (built-in: {known}; or a .toml path)")
+        try:
+            text = path.read_text()
+        except IsADirectoryError:
+            raise InputError(f"scene file {path}: is a directory") from None
+        except (OSError, UnicodeDecodeError) as e:
+            raise InputError(f"scene file {path}: {getattr(e, 'strerror', None) or e}") from None
+        name, base_dir, where = path.stem, str(path.parent), f"scene file {path}"
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise InputError(f"{where}: malformed TOML: {e}") from None
+    try:
+        scene = scene_from_dict(raw, name=name, base_dir=base_dir)
+    except InputError as e:
+        raise InputError(f"{where}: {e}") from None
+    return scene.with_overrides(overrides) if overrides else scene
