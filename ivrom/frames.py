@@ -16,8 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = [
-    "VolumeGeometry",
     "View",
+    "VolumeGeometry",
     "make_view",
     "mitsuba_transforms",
     "rotation_x",
@@ -137,8 +137,8 @@ class View:
         return u[None, :, None] * self.right + v[:, None, None] * self.up
 
     def world_to_pixel(self, p_xyz: np.ndarray) -> np.ndarray:
-        """Project world points ``(..., 3)`` along ``d_v`` to continuous ``(row, col)`` ``(..., 2)``,
-        pixel centres at half-integers."""
+        """Project world points ``(..., 3)`` along ``d_v`` to continuous ``(row, col)``,
+        shape ``(..., 2)``, pixel centres at half-integers."""
         p = np.asarray(p_xyz, dtype=float)
         px = self.pixel_size
         col = p @ self.right / px + 0.5 * self.width

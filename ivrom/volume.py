@@ -126,9 +126,7 @@ def _read_file(path: Path) -> np.ndarray:
                 elif len(keys) == 1:
                     data = z[keys[0]]
                 else:
-                    raise InputError(
-                        f"{where}: .npz holds {len(keys)} arrays; name one 'volume'"
-                    )
+                    raise InputError(f"{where}: .npz holds {len(keys)} arrays; name one 'volume'")
         else:
             raise InputError(f"{where}: unsupported volume format {suffix or '(none)'}")
     except InputError:
