@@ -44,8 +44,15 @@ def _unit_grid(shape_zyx: tuple[int, int, int]) -> tuple[np.ndarray, np.ndarray,
     return z, y, x
 
 
+def _coverage(q: np.ndarray, grad_sq: np.ndarray) -> np.ndarray:
+    """Fraction of a voxel inside the surface ``q = 1``, from the signed distance
+    ``(1 − q) / |∇q|`` in voxels: anti-aliased edges, so gradients see surfaces, not stairs."""
+    dist = (1.0 - q) / np.sqrt(np.maximum(grad_sq, 1e-12))
+    return np.clip(dist + 0.5, 0.0, 1.0)
+
+
 def shepp_logan_3d(shape_zyx: tuple[int, int, int]) -> np.ndarray:
-    """3-D Shepp–Logan head phantom in 12-bit-style values.
+    """3-D Shepp–Logan head phantom in 12-bit-style values, edges anti-aliased over one voxel.
 
     Returns
     -------
@@ -53,13 +60,21 @@ def shepp_logan_3d(shape_zyx: tuple[int, int, int]) -> np.ndarray:
         Values in [0, 4095]: air 0, soft tissue ≈ 819, small lesions ≈ 1228, skull 4095.
     """
     z, y, x = _unit_grid(shape_zyx)
+    nz, ny, nx = shape_zyx
     v = np.zeros(shape_zyx, dtype=np.float32)
     for a_int, a, b, c, x0, y0, z0, phi in _SHEPP_LOGAN:
         p = np.deg2rad(phi)
-        xr = (x - x0) * np.cos(p) + (y - y0) * np.sin(p)
-        yr = -(x - x0) * np.sin(p) + (y - y0) * np.cos(p)
-        inside = (xr / a) ** 2 + (yr / b) ** 2 + ((z - z0) / c) ** 2 <= 1.0
-        v += np.float32(a_int) * inside
+        cos_p, sin_p = np.float32(np.cos(p)), np.float32(np.sin(p))
+        xr = (x - x0) * cos_p + (y - y0) * sin_p
+        yr = -(x - x0) * sin_p + (y - y0) * cos_p
+        zr = z - np.float32(z0)
+        q = (xr / a) ** 2 + (yr / b) ** 2 + (zr / c) ** 2
+        # ∇q in voxel units: unit coordinates span 2 / n per voxel along each axis.
+        gx_r, gy_r = 2 * xr / a**2, 2 * yr / b**2
+        gx = (gx_r * cos_p - gy_r * sin_p) * (2.0 / nx)
+        gy = (gx_r * sin_p + gy_r * cos_p) * (2.0 / ny)
+        gz = 2 * zr / c**2 * (2.0 / nz)
+        v += np.float32(a_int) * _coverage(q, gx**2 + gy**2 + gz**2).astype(np.float32)
     return np.clip(v, 0.0, 1.0) * np.float32(_TWELVE_BIT)
 
 
@@ -117,6 +132,9 @@ def _read_file(path: Path) -> np.ndarray:
     suffix = path.suffix.lower()
     try:
         if suffix == ".npy":
+            with open(path, "rb") as f:
+                if f.read(6) != b"\x93NUMPY":
+                    raise InputError(f"{where}: unreadable: not a NumPy .npy file")
             data = np.load(path, allow_pickle=False)
         elif suffix == ".npz":
             with np.load(path, allow_pickle=False) as z:
@@ -132,7 +150,7 @@ def _read_file(path: Path) -> np.ndarray:
     except InputError:
         raise
     except ValueError as e:
-        if "pickle" in str(e).lower():
+        if "object arrays" in str(e).lower():
             raise InputError(f"{where}: holds Python objects (pickles are refused)") from None
         raise InputError(f"{where}: unreadable: {e}") from None
     except (OSError, EOFError) as e:

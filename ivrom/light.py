@@ -1,0 +1,234 @@
+"""The light: direct transmittance and IVROM's blurred indirect buffer, carried slab to slab.
+
+Both live in the light's own sheared frame (DESIGN.md §3), as VolPack's shadow buffer does:
+each slab is resampled into the buffer once (its attenuation) and the buffer is read once per
+slab (the light reaching its samples), so interpolation error never accumulates. Two users:
+
+- the *interleaved* light buffer, advanced in step with the view's slices (the paper's method);
+- the *light volume*, swept once along the light's own principal axis, storing per voxel the
+  light that reaches it, for lights the interleaved buffer cannot follow (grazing or
+  perpendicular to the view's principal axis). It depends on the light, not the view.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ivrom.frames import VolumeGeometry
+from ivrom.shearwarp import (
+    ImagePlane,
+    factorize,
+    read_bilinear,
+    resample_slice,
+    sample_positions,
+    slice_bounds,
+)
+
+__all__ = ["LightPropagator", "LightVolume", "light_volume", "six_mean"]
+
+
+def six_mean(i_next: np.ndarray, i_cur: np.ndarray) -> np.ndarray:
+    """``I_a``: the mean of six values, Li et al. 2008, eq. (20) and §4 (3).
+
+    The next slice's indirect buffer at the position plus the current slice's buffer at the
+    position and its four neighbours (Kniss et al. 2003's blur of forward-scattered light, one
+    pixel wide). Computed for the interior of the arrays given: inputs (H, W), output
+    (H − 2, W − 2).
+    """
+    return (
+        i_next[1:-1, 1:-1]
+        + i_cur[1:-1, 1:-1]
+        + i_cur[:-2, 1:-1]
+        + i_cur[2:, 1:-1]
+        + i_cur[1:-1, :-2]
+        + i_cur[1:-1, 2:]
+    ) * np.float32(1.0 / 6.0)
+
+
+class LightPropagator:
+    """Direct and indirect light buffers on one light image plane.
+
+    Per slab: :meth:`begin` with the slab's extinction resampled into the light plane, then any
+    number of reads (:meth:`direct`, :meth:`indirect`), then :meth:`end` to attenuate.
+
+    Parameters
+    ----------
+    plane : ImagePlane
+        The light's plane in the slice frame being swept.
+    ds_l : float
+        World path length of the light through one slab.
+    sigma_i_ratio : float
+        ``σ_i / σ_t``.
+    indirect : bool
+        Carry the indirect buffer at all (skipped when ``w_indirect = 0``).
+    indirect_post : bool
+        Eq. (20) as printed (``I_post · I_a``) or ``I_a`` alone.
+    """
+
+    def __init__(
+        self,
+        plane: ImagePlane,
+        ds_l: float,
+        sigma_i_ratio: float,
+        *,
+        indirect: bool,
+        indirect_post: bool,
+    ):
+        self.plane = plane
+        self.ds_l = np.float32(ds_l)
+        self.ratio = np.float32(sigma_i_ratio)
+        self.T = np.ones(plane.size, dtype=np.float32)
+        self.has_indirect = indirect
+        self.indirect_post = indirect_post
+        self.I_cur = np.ones(plane.size, dtype=np.float32) if indirect else None
+        self._window = None
+
+    def begin(self, sigma_l: np.ndarray | None, origin: tuple[int, int]) -> None:
+        """Start a slab whose extinction on the light plane is ``sigma_l`` at pixel ``origin``
+        (``None`` for an empty slab)."""
+        self._window = None
+        if sigma_l is None:
+            self._I_post = self.I_cur
+            return
+        b0, a0 = origin
+        h, w = sigma_l.shape
+        self._window = (slice(b0, b0 + h), slice(a0, a0 + w))
+        tau_l = sigma_l * self.ds_l
+        self._att_T = np.exp(-tau_l)
+        if self.has_indirect:
+            # Li et al. 2008, eq. (19): I_post = I_pre (1 − α_i), α_i from σ_i on the light path.
+            self._I_post = self.I_cur.copy()
+            self._I_post[self._window] *= np.exp(-tau_l * self.ratio)
+
+    def direct(self, c: tuple[float, float], origin: tuple[int, int], size: tuple[int, int]):
+        """Direct light before this slab (``I_pre^D``) at plane position ``(b + c_j, a + c_i)``
+        for the window at ``origin`` of ``size``."""
+        return read_bilinear(self.T, c, origin, size)
+
+    def indirect(self, c: tuple[float, float], origin: tuple[int, int], size: tuple[int, int]):
+        """Eq. (20)'s light factor, ``I_post · I_a`` (or ``I_a``), read like :meth:`direct`."""
+        y0 = origin[0] + int(np.floor(c[0]))
+        x0 = origin[1] + int(np.floor(c[1]))
+        h, w = size[0] + 1, size[1] + 1
+        rows = slice(y0 - 1, y0 + h + 1)
+        cols = slice(x0 - 1, x0 + w + 1)
+        i_post = self._I_post[rows, cols]
+        # Li et al. 2008, §4 (3)–(4): the next slice's buffer holds I_post until it becomes the
+        # current one, so I_a averages I_post at the position with I_cur around it.
+        i_a = six_mean(i_post, self.I_cur[rows, cols])
+        factor = i_a * i_post[1:-1, 1:-1] if self.indirect_post else i_a
+        local = (c[0] - (y0 - origin[0]), c[1] - (x0 - origin[1]))
+        return read_bilinear(factor, local, (0, 0), size)
+
+    def end(self) -> None:
+        """Attenuate the buffers by the slab (eqs. 18–19) and move to the next slab (§4 (4))."""
+        if self._window is not None:
+            self.T[self._window] *= self._att_T
+        if self.has_indirect:
+            self.I_cur = self._I_post
+
+
+@dataclass(frozen=True)
+class LightVolume:
+    """Per-voxel light, arrays ``[z, y, x]`` float32.
+
+    Attributes
+    ----------
+    direct : ndarray
+        Direct transmittance from the light to the voxel centre (``exact``) or to the front of
+        the voxel's slab along the light (``paper``, eq. 16's ``I_pre``).
+    indirect : ndarray or None
+        Eq. (20)'s light factor at the voxel.
+    """
+
+    direct: np.ndarray
+    indirect: np.ndarray | None
+
+
+def light_volume(
+    sigma_t: np.ndarray,
+    geometry: VolumeGeometry,
+    d_l: np.ndarray,
+    *,
+    sigma_i_ratio: float,
+    sample_spacing: float,
+    shadow: str,
+    indirect: bool,
+    indirect_post: bool,
+) -> LightVolume:
+    """Sweep the volume along the light's own principal axis and store the light per voxel.
+
+    Parameters
+    ----------
+    sigma_t : ndarray, shape (nz, ny, nx)
+        Extinction, 1 / world unit.
+    d_l : ndarray, shape (3,)
+        Unit travel direction of the light, world ``(x, y, z)``.
+    shadow : str
+        ``exact``: transmittance at the voxel centre (attenuated inside its own slab);
+        ``paper``: the light before the slab (eq. 16's ``I_pre``).
+    """
+    fac = factorize(geometry, d_l)
+    nk, nj, ni = fac.shape
+    sig = fac.arrange(sigma_t)
+    padded = np.zeros((nk, 1, nj + 2, ni + 2), dtype=np.float32)
+    padded[:, 0, 1:-1, 1:-1] = sig
+    bounds = slice_bounds(sig > 0)
+    kappa, h = sample_positions(nk, sample_spacing)
+    plane = ImagePlane.covering(fac.shear, nj, ni, kappa)
+    prop = LightPropagator(
+        plane,
+        fac.ds_world * h,
+        sigma_i_ratio,
+        indirect=indirect,
+        indirect_post=indirect_post,
+    )
+    ds_l = np.float32(fac.ds_world * h)
+    # Which slab holds each voxel slice, and how far into it the voxel centre lies (0..1).
+    pos = (np.arange(nk) + 0.5) / h
+    slab_of = np.clip(np.floor(pos).astype(int), 0, kappa.size - 1)
+    depth_in = np.clip(pos - slab_of, 0.0, 1.0)
+    direct = np.empty((nk, nj, ni), dtype=np.float32)
+    ind = np.empty((nk, nj, ni), dtype=np.float32) if indirect else None
+    for q, kq in enumerate(kappa):
+        k0, k1, w = _bracket(kq, nk)
+        box = _union(bounds[k0], bounds[k1]) if w > 0 else bounds[k0]
+        c = plane.c(kq)
+        if box[0] < 0:
+            prop.begin(None, (0, 0))
+        else:
+            slab = padded[k0] if w == 0 else padded[k0] * (1 - w) + padded[k1] * w
+            sigma_l, origin = resample_slice(slab, c, box)
+            prop.begin(sigma_l[0], origin)
+        read_c = (-c[0], -c[1])
+        for k in np.flatnonzero(slab_of == q):
+            t_pre = prop.direct(read_c, (0, 0), (nj, ni))
+            if shadow == "exact":
+                t_pre = t_pre * np.exp(-sig[k] * (ds_l * np.float32(depth_in[k])))
+            direct[k] = t_pre
+            if indirect:
+                ind[k] = prop.indirect(read_c, (0, 0), (nj, ni))
+        prop.end()
+    return LightVolume(
+        direct=np.ascontiguousarray(fac.unarrange(direct)),
+        indirect=None if ind is None else np.ascontiguousarray(fac.unarrange(ind)),
+    )
+
+
+def _bracket(kappa: float, nk: int) -> tuple[int, int, float]:
+    """Voxel slices around ``κ`` and the linear weight of the upper one (clamped at the ends, as
+    Mitsuba's grid lookups are)."""
+    k0 = int(np.clip(np.floor(kappa), 0, nk - 1))
+    k1 = min(k0 + 1, nk - 1)
+    w = float(np.clip(kappa - k0, 0.0, 1.0)) if k1 > k0 else 0.0
+    return k0, k1, w
+
+
+def _union(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    if a[0] < 0:
+        return b
+    if b[0] < 0:
+        return a
+    return np.array([min(a[0], b[0]), max(a[1], b[1]), min(a[2], b[2]), max(a[3], b[3])])

@@ -1,0 +1,270 @@
+"""Lacroute's Shear-Warp factorization of an orthographic view, in NumPy.
+
+The volume is re-laid so that the principal axis (largest ray component in voxel units) is the
+slice axis ``k``, ordered front to back; slices are sheared by whole pixels plus one set of four
+bilinear weights per slice, composited into the intermediate image, and the intermediate image is
+warped onto the camera's pixel grid (Lacroute 1994).
+
+Frames: the *slice frame* has continuous voxel coordinates ``(i, j, k)``, voxel centres at
+integers, ``k`` the principal axis. Its arrays are indexed ``[k, j, i]``. A ray with *intercept*
+``(u, v)`` at ``k = 0`` passes slice position ``(u + s_i k, v + s_j k)``. An intermediate image
+pixel ``(b, a)`` is the ray with intercept ``(a − o_i, b − o_j)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from ivrom.frames import View, VolumeGeometry
+
+__all__ = [
+    "Factorization",
+    "ImagePlane",
+    "factorize",
+    "read_bilinear",
+    "resample_slice",
+    "sample_positions",
+    "slice_bounds",
+    "warp",
+]
+
+# Margin (pixels) around everything a slice can touch, so window reads never leave a buffer.
+_MARGIN = 3
+
+
+@dataclass(frozen=True)
+class Factorization:
+    """A direction expressed in one volume's slice frame.
+
+    Attributes
+    ----------
+    axis : int
+        Principal world axis (0 = x, 1 = y, 2 = z).
+    world_axes : tuple of int
+        World axes of the slice frame's ``(k, j, i)``.
+    flip : bool
+        ``k`` runs against the array index (the direction travels towards smaller index).
+    shape : tuple of int
+        ``(nk, nj, ni)``.
+    d : ndarray, shape (3,)
+        The direction in slice-frame voxel units ``(d_i, d_j, d_k)``, ``d_k >= 0``.
+    ds_world : float
+        World path length of the direction per unit of ``k`` (inf if ``d_k = 0``).
+    """
+
+    axis: int
+    world_axes: tuple[int, int, int]
+    flip: bool
+    shape: tuple[int, int, int]
+    d: np.ndarray
+    ds_world: float
+
+    @property
+    def shear(self) -> tuple[float, float]:
+        """Per-slice shear ``(s_j, s_i)`` in voxels per slice."""
+        return float(self.d[1] / self.d[2]), float(self.d[0] / self.d[2])
+
+    @property
+    def perm(self) -> tuple[int, int, int]:
+        """Axis order taking a ``[z, y, x]`` array to ``[k, j, i]``."""
+        return tuple(2 - w for w in self.world_axes)
+
+    def arrange(self, a: np.ndarray) -> np.ndarray:
+        """A ``[z, y, x, ...]`` array as ``[k, j, i, ...]`` (a view; flipped along ``k``)."""
+        out = np.transpose(a, (*self.perm, *range(3, a.ndim)))
+        return out[::-1] if self.flip else out
+
+    def to_slice_frame(self, geometry: VolumeGeometry, p_xyz: np.ndarray) -> np.ndarray:
+        """World points ``(..., 3)`` → slice-frame coordinates ``(..., 3)`` as ``(i, j, k)``."""
+        q = geometry.world_to_index(p_xyz)
+        k, j, i = (q[..., w] for w in self.world_axes)
+        if self.flip:
+            k = (self.shape[0] - 1) - k
+        return np.stack([i, j, k], axis=-1)
+
+    def direction_in(self, geometry: VolumeGeometry, d_xyz: np.ndarray) -> np.ndarray:
+        """A world direction in this slice frame's voxel units ``(i, j, k)`` (not normalized)."""
+        return _direction_in(self.world_axes, self.flip, geometry, d_xyz)
+
+    def unarrange(self, a: np.ndarray) -> np.ndarray:
+        """Inverse of :meth:`arrange`: a ``[k, j, i, ...]`` array back to ``[z, y, x, ...]``."""
+        a = a[::-1] if self.flip else a
+        inverse = tuple(int(x) for x in np.argsort(self.perm))
+        return np.transpose(a, (*inverse, *range(3, a.ndim)))
+
+
+def _direction_in(
+    world_axes: tuple[int, int, int], flip: bool, geometry: VolumeGeometry, d_xyz: np.ndarray
+) -> np.ndarray:
+    q = np.asarray(d_xyz, dtype=float) / geometry.spacing_xyz
+    k, j, i = (q[w] for w in world_axes)
+    return np.array([i, j, -k if flip else k])
+
+
+def factorize(
+    geometry: VolumeGeometry, d_xyz: np.ndarray, axis: int | None = None
+) -> Factorization:
+    """Slice frame for a unit world direction (Lacroute 1994).
+
+    The principal axis is the one with the largest ``|component|`` of the direction in voxel-scaled
+    coordinates (DESIGN.md §3), unless ``axis`` forces one; ``k`` is flipped so the direction
+    travels towards larger ``k``.
+    """
+    d_xyz = np.asarray(d_xyz, dtype=float)
+    vox = d_xyz / geometry.spacing_xyz
+    if axis is None:
+        axis = int(np.argmax(np.abs(vox)))
+    world_axes = (axis, *[w for w in (2, 1, 0) if w != axis])
+    flip = bool(vox[axis] < 0)
+    shape = tuple(geometry.shape_zyx[2 - w] for w in world_axes)
+    d = _direction_in(world_axes, flip, geometry, d_xyz)
+    ds = geometry.spacing_xyz[axis] / abs(d_xyz[axis]) if d_xyz[axis] != 0 else np.inf
+    return Factorization(axis, world_axes, flip, shape, d, float(ds))
+
+
+def sample_positions(nk: int, sample_spacing: float) -> tuple[np.ndarray, float]:
+    """Slab centres ``κ_q`` along ``k`` (voxel units) and the slab thickness ``h`` in voxels.
+
+    ``Q = round(nk / spacing)`` slabs of thickness ``h = nk / Q`` tile ``[−1/2, nk − 1/2]``, the
+    box's extent, so the first and last slabs end on the box faces as Mitsuba's medium does.
+    """
+    q = max(1, round(nk / sample_spacing))
+    h = nk / q
+    return (np.arange(q) + 0.5) * h - 0.5, h
+
+
+@dataclass(frozen=True)
+class ImagePlane:
+    """An image in a slice frame: intercept offsets and size for a shear over a ``κ`` range.
+
+    Pixel ``(b, a)`` is the ray with intercept ``(a − o_i, b − o_j)``; slice position
+    ``x = a + c_i(κ)`` with ``c_i(κ) = s_i κ − o_i`` (and likewise for ``j``).
+    """
+
+    shear: tuple[float, float]
+    offset: tuple[int, int]
+    size: tuple[int, int]
+
+    @classmethod
+    def covering(cls, shear: tuple[float, float], nj: int, ni: int, kappa: np.ndarray):
+        """The smallest plane whose pixels cover slice positions ``[−M, n − 1 + M]`` at every
+        ``κ`` (M = margin), so every window read lands inside it."""
+        offs, size = [], []
+        for s, n in zip(shear, (nj, ni), strict=True):
+            sk = s * np.asarray(kappa)
+            u_min = -_MARGIN - sk.max()
+            u_max = n - 1 + _MARGIN - sk.min()
+            o = -int(np.floor(u_min))
+            offs.append(o)
+            size.append(int(np.ceil(u_max)) + o + 2)
+        return cls(shear=shear, offset=(offs[0], offs[1]), size=(size[0], size[1]))
+
+    def c(self, kappa: float) -> tuple[float, float]:
+        """Slice position minus pixel index, ``(c_j, c_i)``, at slab centre ``κ``."""
+        return (self.shear[0] * kappa - self.offset[0], self.shear[1] * kappa - self.offset[1])
+
+
+def slice_bounds(occupied: np.ndarray) -> np.ndarray:
+    """Bounding box of each slice's non-zero voxels: ``(nk, 4)`` rows ``(r0, r1, c0, c1)``
+    inclusive, or ``(-1, -1, -1, -1)`` for an empty slice (Lacroute's transparent-run skipping,
+    reduced to one box per slice)."""
+    nk = occupied.shape[0]
+    out = np.full((nk, 4), -1, dtype=np.int64)
+    rows = occupied.any(axis=2)
+    cols = occupied.any(axis=1)
+    for k in range(nk):
+        r = np.flatnonzero(rows[k])
+        if r.size:
+            c = np.flatnonzero(cols[k])
+            out[k] = (r[0], r[-1], c[0], c[-1])
+    return out
+
+
+def resample_slice(
+    padded: np.ndarray, c: tuple[float, float], box: tuple[int, int, int, int]
+) -> tuple[np.ndarray, tuple[int, int]]:
+    """Bilinearly resample a zero-padded slice onto the pixels of an image plane.
+
+    One set of four weights serves the whole slice (Lacroute 1994). Only the pixels that can
+    see the slice's non-zero box are returned.
+
+    Parameters
+    ----------
+    padded : ndarray, shape (C, nj + 2, ni + 2)
+        Channels of one slice with one zero pixel on every side.
+    c : tuple of float
+        ``(c_j, c_i)``: pixel ``(b, a)`` samples slice position ``(b + c_j, a + c_i)``.
+    box : tuple of int
+        Non-zero box ``(r0, r1, c0, c1)`` of the slice, inclusive, unpadded indices.
+
+    Returns
+    -------
+    values : ndarray, shape (C, r1 − r0 + 2, c1 − c0 + 2)
+    origin : tuple of int
+        Pixel ``(b0, a0)`` of ``values[:, 0, 0]``.
+    """
+    r0, r1, c0, c1 = box
+    y0 = int(np.floor(c[0]))
+    x0 = int(np.floor(c[1]))
+    fy = np.float32(c[0] - y0)
+    fx = np.float32(c[1] - x0)
+    top = padded[:, r0 : r1 + 2, c0 : c1 + 3]
+    bottom = padded[:, r0 + 1 : r1 + 3, c0 : c1 + 3]
+    rows = top * (1 - fy) + bottom * fy
+    values = rows[:, :, :-1] * (1 - fx) + rows[:, :, 1:] * fx
+    return values, (r0 - 1 - y0, c0 - 1 - x0)
+
+
+def read_bilinear(
+    image: np.ndarray, c: tuple[float, float], origin: tuple[int, int], size: tuple[int, int]
+) -> np.ndarray:
+    """Read ``image`` (C, H, W) bilinearly at pixels ``(b + c_j, a + c_i)`` for the window
+    ``b ∈ [b0, b0 + h)``, ``a ∈ [a0, a0 + w)``; the window must lie inside ``image``."""
+    y0 = int(np.floor(c[0]))
+    x0 = int(np.floor(c[1]))
+    fy = np.float32(c[0] - y0)
+    fx = np.float32(c[1] - x0)
+    b, a = origin[0] + y0, origin[1] + x0
+    h, w = size
+    if b < 0 or a < 0 or b + h + 1 > image.shape[-2] or a + w + 1 > image.shape[-1]:
+        raise AssertionError("bilinear read outside its buffer")  # a sizing bug, not bad input
+    top = image[..., b : b + h, a : a + w + 1]
+    bottom = image[..., b + 1 : b + h + 1, a : a + w + 1]
+    rows = top * (1 - fy) + bottom * fy
+    return rows[..., :-1] * (1 - fx) + rows[..., 1:] * fx
+
+
+def warp(
+    intermediate: np.ndarray,
+    plane: ImagePlane,
+    fac: Factorization,
+    geometry: VolumeGeometry,
+    view: View,
+) -> np.ndarray:
+    """Warp the intermediate image onto the camera's pixel grid (bilinear, black outside).
+
+    Each camera pixel's ray is intersected with the plane ``k = 0`` of the slice frame; its
+    intercept ``(u, v)`` is the intermediate pixel ``(v + o_j, u + o_i)``: a 2-D affine map.
+
+    Parameters
+    ----------
+    intermediate : ndarray, shape (C, Hi, Wi)
+
+    Returns
+    -------
+    ndarray, shape (H, W, C), float32
+    """
+    p = fac.to_slice_frame(geometry, view.pixel_centres())
+    s_j, s_i = fac.shear
+    u = p[..., 0] - p[..., 2] * s_i
+    v = p[..., 1] - p[..., 2] * s_j
+    coords = np.stack([v + plane.offset[0], u + plane.offset[1]])
+    out = np.empty((view.height, view.width, intermediate.shape[0]), dtype=np.float32)
+    for ch in range(intermediate.shape[0]):
+        out[..., ch] = ndimage.map_coordinates(
+            intermediate[ch], coords, order=1, mode="constant", cval=0.0, prefilter=False
+        )
+    return out
