@@ -1,0 +1,168 @@
+"""``ivrom compare`` and ``ivrom metrics``: the comparator's command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from ivrom.cli import add_scene_arguments, check_writable, scene_from_args
+from ivrom.errors import InputError
+
+__all__ = ["add_experiment_commands", "metrics_schema", "validate_metrics_json"]
+
+
+def metrics_schema() -> dict[str, Any]:
+    """The JSON Schema of ``metrics.json``."""
+    text = (resources.files("experiments") / "schemas" / "metrics.schema.json").read_text()
+    return json.loads(text)
+
+
+def validate_metrics_json(data: dict[str, Any]) -> None:
+    """Raise ``jsonschema.ValidationError`` unless ``data`` follows the schema."""
+    import jsonschema
+
+    jsonschema.validate(data, metrics_schema())
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def _cmd_compare(args: argparse.Namespace) -> int:
+    from experiments.compare import compare, select_rows
+    from experiments.report import write_report
+    from ivrom.atomic import write_text_atomic
+    from ivrom.exr import write_exr
+    from reference import write_reference_exr
+
+    scene = scene_from_args(args)
+    rows = [r.strip() for r in args.rows.split(",")] if args.rows else None
+    select_rows(rows)
+    out = Path(args.out or f"results/{scene.name}-{scene.content_hash()}")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InputError(f"cannot create output folder {out}: {e.strerror or e}") from None
+    check_writable(out / "metrics.json")
+    comparison = compare(
+        scene,
+        rows=rows,
+        spp=args.spp,
+        passes=args.passes,
+        seed=args.seed,
+        cache_dir=args.cache_dir,
+        use_cache=not args.no_cache,
+        variant=args.variant,
+        threads=args.threads,
+    )
+    for r in comparison.rows:
+        write_exr(
+            out / f"ivrom_{r.name}.exr",
+            {c: r.image[..., i] for i, c in enumerate("RGB")},
+            {"ivrom": {"row": r.name, "model": r.row.ivrom_model, "overrides": r.row.overrides,
+                       "scene_toml": scene.to_toml(), "scene_hash": scene.content_hash()}},
+        )
+    write_reference_exr(out / "reference.exr", comparison.reference)
+    write_report(comparison, out)
+    data = comparison.to_json()
+    validate_metrics_json(data)
+    text = json.dumps(data, indent=2)
+    write_text_atomic(out / "metrics.json", text + "\n")
+    if args.json:
+        print(text)
+    else:
+        _print_table(comparison)
+        print(f"wrote {out}/report.html, metrics.json, EXRs and PNG panels", file=sys.stderr)
+    return 0
+
+
+def _print_table(comparison) -> None:
+    cols = ("relmse", "relmse_floor", "flip_hdr", "ssim", "delta_e2000_mean", "energy_ratio")
+    print(f"{'row':12s} " + " ".join(f"{c:>16s}" for c in cols))
+    for r in comparison.rows:
+        vals = []
+        for c in cols:
+            v = r.metrics.get(c)
+            vals.append(f"{'–' if v is None else f'{v:.4g}':>16s}")
+        print(f"{r.name:12s} " + " ".join(vals))
+
+
+def _cmd_metrics(args: argparse.Namespace) -> int:
+    from experiments.metrics import compute_floors, compute_metrics
+    from ivrom.exr import read_exr, read_rgb
+
+    ref_ch, _ = read_exr(args.reference)
+    test_ch, _ = read_exr(args.test)
+    prefix = "" if args.estimator == "rgb" else f"{args.estimator}."
+    stderr_prefix = "multiple_stderr." if args.estimator == "rgb" else f"{args.estimator}_stderr."
+    reference = read_rgb(ref_ch, prefix, where=f"EXR file {args.reference}")
+    test = read_rgb(test_ch, args.test_prefix, where=f"EXR file {args.test}")
+    if reference.shape != test.shape:
+        raise InputError(
+            f"images differ in shape: {args.reference} is {reference.shape[1]}×"
+            f"{reference.shape[0]}, {args.test} is {test.shape[1]}×{test.shape[0]}"
+        )
+    stderr = None
+    if all(f"{stderr_prefix}{c}" in ref_ch for c in "RGB"):
+        stderr = read_rgb(ref_ch, stderr_prefix)
+    values = compute_metrics(reference, test, reference_stderr=stderr)
+    floors = compute_floors(reference, reference_stderr=stderr) if stderr is not None else {}
+    result = {"reference": str(args.reference), "test": str(args.test), "metrics": values,
+              "floors": floors or None}
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        for key, value in values.items():
+            floor = floors.get(f"{key}_floor")
+            shown = "unknown (no stderr channels)" if value is None else f"{value:.6g}"
+            extra = f"   floor {floor:.4g}" if floor is not None else ""
+            print(f"{key:18s} {shown}{extra}")
+        if stderr is None:
+            print("noise floors: unknown (the reference has no stderr channels)", file=sys.stderr)
+    return 0
+
+
+def add_experiment_commands(sub) -> None:
+    """Register ``compare`` and ``metrics`` on the ``ivrom`` parser."""
+    from reference.cli import _add_cache_dir
+
+    p = sub.add_parser(
+        "compare",
+        help="the main job: IVROM's decomposed rows against the Mitsuba reference, with a report",
+    )
+    add_scene_arguments(p, optional=True)
+    p.add_argument("--out", help="output folder (default results/SCENE-HASH)")
+    p.add_argument("--spp", type=_positive_int, default=4096, help="reference spp (total)")
+    p.add_argument("--passes", type=_positive_int, default=8, help="independent reference passes")
+    p.add_argument("--seed", type=int, default=0, help="reference seed")
+    p.add_argument("--rows", help="comma-separated rows (default: all)")
+    p.add_argument("--variant", help="Mitsuba variant (default: best that works)")
+    p.add_argument("--threads", type=_positive_int, help="DrJit threads")
+    p.add_argument("--no-cache", action="store_true", help="render the reference anew")
+    _add_cache_dir(p)
+    p.add_argument("--json", action="store_true", help="print metrics.json on stdout")
+    p.set_defaults(func=_cmd_compare)
+
+    p = sub.add_parser("metrics", help="every metric between two EXR files (reference first)")
+    p.add_argument("reference", help="reference EXR (with *_stderr channels for noise floors)")
+    p.add_argument("test", help="test EXR")
+    p.add_argument(
+        "--estimator",
+        choices=("rgb", "single", "multiple", "multiple_only"),
+        default="rgb",
+        help="reference channels: R,G,B (default) or an estimator's",
+    )
+    p.add_argument("--test-prefix", default="", help="test channel prefix, e.g. direct.")
+    p.add_argument("--json", action="store_true", help="print JSON on stdout")
+    p.set_defaults(func=_cmd_metrics)
+

@@ -1,0 +1,242 @@
+"""The comparator: IVROM's decomposed approximations scored against Mitsuba, with noise floors.
+
+DESIGN.md §5: each row pairs one IVROM model with the Mitsuba estimator it approximates.
+
+| row           | IVROM                   | reference estimator   |
+|---------------|-------------------------|-----------------------|
+| shadow        | direct, w_direct = 0    | single                |
+| direct        | direct                  | single                |
+| indirect      | indirect                | multiple − single     |
+| ivrom         | ivrom                   | multiple              |
+| blinn-phong   | blinn-phong             | multiple              |
+| absorption    | absorption              | multiple              |
+"""
+
+from __future__ import annotations
+
+import platform
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from experiments.metrics import compute_floors, compute_metrics
+from ivrom import __version__, prepare, render
+from ivrom.errors import InputError
+from ivrom.scene import Scene
+
+__all__ = ["ROWS", "Comparison", "Row", "RowResult", "compare", "medium_mask"]
+
+
+@dataclass(frozen=True)
+class Row:
+    """One line of the decomposition: an IVROM model, its overrides, the matching estimator."""
+
+    name: str
+    ivrom_model: str
+    reference_estimator: str
+    overrides: tuple[str, ...] = ()
+
+
+ROWS: tuple[Row, ...] = (
+    Row("shadow", "direct", "single", ("ivrom.w_direct=0",)),
+    Row("direct", "direct", "single"),
+    Row("indirect", "indirect", "multiple_only"),
+    Row("ivrom", "ivrom", "multiple"),
+    Row("blinn-phong", "blinn-phong", "multiple"),
+    Row("absorption", "absorption", "multiple"),
+)
+ROW_NAMES = tuple(r.name for r in ROWS)
+
+
+@dataclass(frozen=True)
+class RowResult:
+    """A row's IVROM image and its metrics against the reference estimator.
+
+    Attributes
+    ----------
+    image : ndarray, shape (H, W, 3)
+        The IVROM radiance.
+    metrics : dict
+        :func:`experiments.metrics.compute_metrics` keys.
+    floors : dict
+        ``{metric + "_floor": value}``: what each metric reads for a perfect image, given the
+        reference's noise (:func:`experiments.metrics.compute_floors`).
+    """
+
+    row: Row
+    image: np.ndarray
+    ivrom_seconds: float
+    metrics: dict[str, float | None]
+    floors: dict[str, float]
+
+    @property
+    def name(self) -> str:
+        return self.row.name
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """The whole comparison of one scene: the reference, the rows, the mask and provenance."""
+
+    scene: Scene
+    reference: Any
+    reference_key: str
+    rows: tuple[RowResult, ...]
+    mask: np.ndarray
+    versions: dict[str, str]
+    preprocess_s: float = 0.0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def row(self, name: str) -> RowResult:
+        for r in self.rows:
+            if r.name == name:
+                return r
+        raise KeyError(name)
+
+    def to_json(self) -> dict[str, Any]:
+        """``metrics.json`` (schema: ``experiments/schemas/metrics.schema.json``)."""
+        prov = self.reference.provenance
+        return {
+            "scene": self.scene.name,
+            "scene_hash": self.scene.content_hash(),
+            "versions": self.versions,
+            "mask_pixels": int(self.mask.sum()),
+            "reference": {
+                "spp": int(prov.get("spp", 0)),
+                "passes": int(prov.get("passes", 0)),
+                "variant": str(prov.get("variant", "")),
+                "seconds": float(self.reference.seconds),
+                "cached": bool(self.reference.cached),
+                "key": self.reference_key,
+            },
+            "rows": [
+                {
+                    "name": r.name,
+                    "ivrom_model": r.row.ivrom_model,
+                    "reference_estimator": r.row.reference_estimator,
+                    "overrides": list(r.row.overrides),
+                    "ivrom_seconds": r.ivrom_seconds,
+                    "metrics": r.metrics,
+                    "floors": r.floors,
+                }
+                for r in self.rows
+            ],
+        }
+
+
+def medium_mask(absorption: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    """Pixels that see the medium: where IVROM's absorption image or the reference is non-zero.
+
+    The background is black in both renderers; leaving it in would dilute every mean-type metric
+    by the frame's empty area, so metrics are averaged over these pixels only.
+    """
+    return (absorption.max(axis=-1) > 0) | (reference.max(axis=-1) > 0)
+
+
+def _versions() -> dict[str, str]:
+    import drjit
+    import mitsuba
+
+    return {
+        "ivrom": __version__,
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "mitsuba": mitsuba.__version__,
+        "drjit": drjit.__version__,
+    }
+
+
+def select_rows(names: Sequence[str] | None) -> tuple[Row, ...]:
+    """Rows by name, in the table's order; every name must be known."""
+    if not names:
+        return ROWS
+    unknown = [n for n in names if n not in ROW_NAMES]
+    if unknown:
+        raise InputError(f"unknown row {unknown[0]!r} (rows: {', '.join(ROW_NAMES)})")
+    return tuple(r for r in ROWS if r.name in set(names))
+
+
+def compare(
+    scene: Scene,
+    *,
+    rows: Sequence[str] | None = None,
+    spp: int = 1024,
+    passes: int = 8,
+    seed: int = 0,
+    cache_dir=None,
+    use_cache: bool = True,
+    variant: str | None = None,
+    threads: int | None = None,
+    progress: bool | None = None,
+    mask: np.ndarray | None = None,
+) -> Comparison:
+    """Compare IVROM's models with the Mitsuba reference of the same scene.
+
+    Parameters
+    ----------
+    scene : Scene
+    rows : sequence of str, optional
+        Row names (default: all of :data:`ROWS`).
+    spp, passes, seed : int
+        The reference's total samples per pixel, independent passes and seed.
+    cache_dir, use_cache, variant, threads, progress
+        Passed to :func:`reference.reference_cached`.
+    mask : ndarray of bool, shape (H, W), optional
+        Pixels to score (default: :func:`medium_mask`).
+
+    Returns
+    -------
+    Comparison
+    """
+    from reference import reference_cached
+
+    chosen = select_rows(rows)
+    ref, key = reference_cached(
+        scene,
+        cache_dir=cache_dir,
+        use_cache=use_cache,
+        variant=variant,
+        threads=threads,
+        progress=progress,
+        spp=spp,
+        passes=passes,
+        seed=seed,
+    )
+    prepared = prepare(scene)
+    absorption = render(scene, "absorption", prepared=prepared).image
+    if mask is None:
+        mask = medium_mask(absorption, ref.mean["multiple"])
+    elif mask.shape != absorption.shape[:2]:
+        raise InputError(f"mask shape {mask.shape} does not match the image {absorption.shape[:2]}")
+    results = []
+    floors_by_estimator: dict[str, dict[str, float]] = {}
+    for row in chosen:
+        row_scene = scene.with_overrides(row.overrides) if row.overrides else scene
+        r = render(row_scene, row.ivrom_model, prepared=prepared)
+        target = ref.mean[row.reference_estimator]
+        stderr = ref.stderr[row.reference_estimator]
+        metrics = compute_metrics(target, r.image, reference_stderr=stderr, mask=mask)
+        if row.reference_estimator not in floors_by_estimator:
+            floors_by_estimator[row.reference_estimator] = compute_floors(
+                target, reference_stderr=stderr, mask=mask
+            )
+        results.append(
+            RowResult(
+                row=row,
+                image=r.image,
+                ivrom_seconds=r.render_s,
+                metrics=metrics,
+                floors=floors_by_estimator[row.reference_estimator],
+            )
+        )
+    return Comparison(
+        scene=scene,
+        reference=ref,
+        reference_key=key,
+        rows=tuple(results),
+        mask=mask,
+        versions=_versions(),
+        preprocess_s=prepared.seconds,
+    )
