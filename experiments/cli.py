@@ -69,8 +69,15 @@ def _cmd_compare(args: argparse.Namespace) -> int:
         write_exr(
             out / f"ivrom_{r.name}.exr",
             {c: r.image[..., i] for i, c in enumerate("RGB")},
-            {"ivrom": {"row": r.name, "model": r.row.ivrom_model, "overrides": r.row.overrides,
-                       "scene_toml": scene.to_toml(), "scene_hash": scene.content_hash()}},
+            {
+                "ivrom": {
+                    "row": r.name,
+                    "model": r.row.ivrom_model,
+                    "overrides": r.row.overrides,
+                    "scene_toml": scene.to_toml(),
+                    "scene_hash": scene.content_hash(),
+                }
+            },
         )
     write_reference_exr(out / "reference.exr", comparison.reference)
     write_report(comparison, out)
@@ -117,8 +124,12 @@ def _cmd_metrics(args: argparse.Namespace) -> int:
         stderr = read_rgb(ref_ch, stderr_prefix)
     values = compute_metrics(reference, test, reference_stderr=stderr)
     floors = compute_floors(reference, reference_stderr=stderr) if stderr is not None else {}
-    result = {"reference": str(args.reference), "test": str(args.test), "metrics": values,
-              "floors": floors or None}
+    result = {
+        "reference": str(args.reference),
+        "test": str(args.test),
+        "metrics": values,
+        "floors": floors or None,
+    }
     if args.json:
         print(json.dumps(result, indent=2))
     else:
@@ -165,4 +176,3 @@ def add_experiment_commands(sub) -> None:
     p.add_argument("--test-prefix", default="", help="test channel prefix, e.g. direct.")
     p.add_argument("--json", action="store_true", help="print JSON on stdout")
     p.set_defaults(func=_cmd_metrics)
-
