@@ -102,7 +102,7 @@ def write_report(comparison, out_dir: str | Path) -> dict[str, Path]:
     white = white_radiance(comparison.scene)
     written: dict[str, Path] = {}
     n = len(comparison.rows)
-    fig = Figure(figsize=(12, 3.0 * n))
+    fig = Figure(figsize=(12, 3.0 * n), layout="constrained")
     axes = fig.subplots(n, 4, squeeze=False)
     for ax_row, r in zip(axes, comparison.rows, strict=True):
         _panel(fig, ax_row, comparison, r, white)
@@ -110,7 +110,7 @@ def write_report(comparison, out_dir: str | Path) -> dict[str, Path]:
     written["panels"] = out / "panels.png"
     _save(fig, written["panels"])
     for r in comparison.rows:
-        fig = Figure(figsize=(12, 3.2))
+        fig = Figure(figsize=(12, 3.2), layout="constrained")
         axes = fig.subplots(1, 4, squeeze=False)
         _panel(fig, axes[0], comparison, r, white)
         written[f"panel_{r.name}"] = out / f"panel_{r.name}.png"
