@@ -1,0 +1,69 @@
+"""The Mitsuba 3 reference of an IVROM scene: single and multiple scattering with error bars.
+
+Public API
+----------
+render_reference(scene, *, spp, passes, seed, variant=None, threads=None, ...) -> ReferenceResult
+reference_cached(scene, *, cache_dir=None, use_cache=True, ...) -> (ReferenceResult, key)
+ReferenceCache(root=None): get / put / entries / clear;  cache_key, default_cache_dir
+choose_variant(requested=None) -> str;  activate(variant, threads=None)
+to_mitsuba_dict(scene, ...) -> dict;  translate(scene, ...) -> Translation;  plan_layout(...)
+write_reference_exr(path, result);  read_reference_exr(path) -> ReferenceResult
+
+See DESIGN.md §4 for the facts this builds on.
+"""
+
+from reference.variant import configure_llvm_path
+
+# drjit reads DRJIT_LIBLLVM_PATH when its LLVM backend starts: set it before anything imports it.
+configure_llvm_path()
+
+from reference.cache import (  # noqa: E402
+    CacheEntry,
+    ReferenceCache,
+    cache_key,
+    default_cache_dir,
+    reference_cached,
+)
+from reference.estimators import (  # noqa: E402
+    ESTIMATORS,
+    ReferenceResult,
+    pass_seed,
+    read_reference_exr,
+    reference_scene,
+    relative_stderr,
+    render_reference,
+    write_reference_exr,
+)
+from reference.translate import (  # noqa: E402
+    MediumLayout,
+    Translation,
+    plan_layout,
+    to_mitsuba_dict,
+    translate,
+)
+from reference.variant import activate, choose_variant, probe_variant  # noqa: E402
+
+__all__ = [
+    "ESTIMATORS",
+    "CacheEntry",
+    "MediumLayout",
+    "ReferenceCache",
+    "ReferenceResult",
+    "Translation",
+    "activate",
+    "cache_key",
+    "choose_variant",
+    "configure_llvm_path",
+    "default_cache_dir",
+    "pass_seed",
+    "plan_layout",
+    "probe_variant",
+    "read_reference_exr",
+    "reference_cached",
+    "reference_scene",
+    "relative_stderr",
+    "render_reference",
+    "to_mitsuba_dict",
+    "translate",
+    "write_reference_exr",
+]

@@ -1,0 +1,441 @@
+"""Mitsuba estimators of the scene's radiance, with per-pixel error bars.
+
+Three estimators (DESIGN.md §4): *single* scattering is ``volpath`` with ``max_depth = 2`` (camera
+ray → one scattering event → light), *multiple* is ``max_depth = −1`` (unbounded, Russian roulette
+from ``rr_depth`` on), and *multiple_only* is their difference. Single and multiple are rendered
+with the same seed in each pass, so their paths agree up to the first scattering event and the
+difference carries only the multiple-scattering noise. Where the albedo is zero wherever σ_t is not,
+every order above one vanishes: multiple equals single and is not rendered.
+
+Integrator: ``volpath``. With a one-channel σ_t its free-flight sampling is exact in every colour
+channel, and the RGB albedo only weights the path (``σ_s / σ_t`` at a real collision), so it is
+unbiased; ``volpathmis`` (spectral MIS, Miller et al. 2019) exists for spectrally varying σ_t,
+agrees with it within noise on such a medium and costs more (``tests/test_reference.py``).
+
+Noise: ``K`` passes with distinct seeds, pass ``p`` with ``n_p`` samples per pixel giving the pixel
+mean ``x_p``. The reference is ``m = Σ n_p x_p / N`` (``N = Σ n_p``); the per-sample variance is
+estimated by ``s² = Σ n_p (x_p − m)² / (K − 1)`` and the standard error of the mean is
+``√(s² / N)`` (for equal passes: the usual ``std(x_p) / √K``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import sys
+import time
+from dataclasses import dataclass, field, replace
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ivrom.errors import InputError
+from ivrom.exr import read_exr, read_rgb, write_exr
+from ivrom.scene import IvromSettings, ReferenceSettings, Scene
+from reference.translate import integrator_dict, translate
+from reference.variant import activate, choose_variant
+
+__all__ = [
+    "ESTIMATORS",
+    "FORMAT_VERSION",
+    "SINGLE_DEPTH",
+    "ReferenceResult",
+    "pass_seed",
+    "read_reference_exr",
+    "reference_scene",
+    "relative_stderr",
+    "render_reference",
+    "validate_settings",
+    "write_reference_exr",
+]
+
+ESTIMATORS: tuple[str, ...] = ("single", "multiple", "multiple_only")
+SINGLE_DEPTH = 2
+#: Bumped whenever the estimators change meaning; part of the cache key.
+FORMAT_VERSION = 1
+#: Samples (pixels × spp) per ``mi.render`` call; more passes are used beyond it.
+MAX_SAMPLES_PER_CALL = 1 << 24
+MIN_PASSES = 4
+DEFAULT_MAX_SECONDS = 600.0
+
+_INTEGRATOR_NOTE = (
+    "volpath: unbiased for RGB albedo with a one-channel sigma_t; volpathmis agrees within "
+    "noise there and is slower"
+)
+_STATISTIC = "sqrt(mean(stderr^2)) / mean(mean) over all pixels and channels"
+
+
+@dataclass(frozen=True)
+class ReferenceResult:
+    """A Mitsuba reference: per-pixel means and standard errors of each estimator.
+
+    Attributes
+    ----------
+    mean, stderr : dict of str to ndarray, shape (H, W, 3), float32
+        Keys ``single``, ``multiple``, ``multiple_only`` (= multiple − single); radiance in the
+        units of the light's irradiance per steradian; ``stderr`` is the standard error of the mean.
+    provenance : dict
+        JSON-ready record of how the result was made (versions, variant, integrator, spp, passes,
+        seeds, depths, phase, scene TOML and hash, seconds per estimator, medium layout).
+    seconds : float
+        Wall seconds the render took (for a cached result: when it was made).
+    cached : bool
+        Returned from the cache rather than rendered now.
+    """
+
+    mean: dict[str, np.ndarray]
+    stderr: dict[str, np.ndarray]
+    provenance: dict[str, Any] = field(repr=False)
+    seconds: float
+    cached: bool = False
+
+    @property
+    def single(self) -> np.ndarray:
+        """Mean single scattering, (H, W, 3)."""
+        return self.mean["single"]
+
+    @property
+    def multiple(self) -> np.ndarray:
+        """Mean multiple scattering (all orders), (H, W, 3)."""
+        return self.mean["multiple"]
+
+    def mean_rgb(self, estimator: str) -> list[float]:
+        """The image's mean colour for one estimator."""
+        return [float(c) for c in self.mean[estimator].reshape(-1, 3).mean(axis=0)]
+
+
+def reference_scene(scene: Scene) -> Scene:
+    """The scene as the reference sees it: the ``[ivrom]`` and ``[reference]`` tables reset to
+    their defaults. ``[ivrom]`` does not change the reference, so IVROM parameter changes reuse
+    references; ``[reference]`` holds the estimator settings, which the cache key hashes on their
+    own (as requested, not as the scene's defaults), so a setting written into the scene and the
+    same setting passed as a flag give the same key."""
+    return scene.replace(ivrom=IvromSettings(), reference=ReferenceSettings())
+
+
+def pass_seed(seed: int, index: int) -> int:
+    """The 32-bit seed of pass ``index`` of a reference with seed ``seed``.
+
+    Hashed rather than ``seed + index`` so that references with neighbouring seeds share no pass.
+    """
+    digest = hashlib.sha256(f"ivrom-reference:{seed}:{index}".encode()).digest()
+    return int.from_bytes(digest[:4], "little")
+
+
+def relative_stderr(mean: np.ndarray, stderr: np.ndarray) -> float:
+    """The image's relative standard error: ``sqrt(mean(stderr²)) / mean(mean)``.
+
+    The typical pixel's standard error relative to the image's mean brightness; dividing by the
+    mean image rather than by each pixel keeps dark pixels from dominating. 0 for an exactly black
+    image.
+    """
+    m = float(np.mean(mean, dtype=np.float64))
+    s = float(np.sqrt(np.mean(np.square(stderr, dtype=np.float64))))
+    if m <= 0.0:
+        return 0.0 if s == 0.0 else math.inf
+    return s / m
+
+
+class _Accumulator:
+    """Weighted running mean and sum of squared deviations (West 1979), float64."""
+
+    def __init__(self) -> None:
+        self.weight = 0
+        self.count = 0
+        self.mean: np.ndarray | None = None
+        self.m2: np.ndarray | None = None
+
+    def add(self, x: np.ndarray, n: int) -> None:
+        x = np.asarray(x, dtype=np.float64)
+        if self.mean is None:
+            self.mean, self.m2 = np.zeros_like(x), np.zeros_like(x)
+        self.weight += n
+        self.count += 1
+        delta = x - self.mean
+        self.mean += delta * (n / self.weight)
+        self.m2 += n * delta * (x - self.mean)
+
+    def stderr(self) -> np.ndarray:
+        if self.count < 2:
+            return np.full_like(self.mean, np.inf)
+        return np.sqrt(np.maximum(self.m2, 0.0) / (self.count - 1) / self.weight)
+
+
+def _render(mi, mi_scene, integrator, spp: int, seed: int) -> np.ndarray:
+    """One ``mi.render`` call, evaluated: on llvm/cuda ``mi.render`` is lazy, and ``np.array``
+    forces the kernel to run before the clock stops (DESIGN.md §4)."""
+    return np.array(
+        mi.render(mi_scene, integrator=integrator, spp=spp, seed=seed), dtype=np.float64
+    )
+
+
+def _pass_sizes(spp: int, passes: int, pixels: int) -> list[int]:
+    """Split ``spp`` samples per pixel into at least ``passes`` passes of near-equal size, each at
+    most ``MAX_SAMPLES_PER_CALL`` samples."""
+    per_call = max(1, MAX_SAMPLES_PER_CALL // max(pixels, 1))
+    k = max(passes, math.ceil(spp / per_call))
+    base, extra = divmod(spp, k)
+    return [base + (1 if i < extra else 0) for i in range(k)]
+
+
+def _progress(total: int, enabled: bool | None):
+    from tqdm import tqdm
+
+    disable = not sys.stderr.isatty() if enabled is None else not enabled
+    return tqdm(total=total, unit="pass", desc="reference", file=sys.stderr, disable=disable)
+
+
+def validate_settings(
+    spp, passes, seed, max_depth=-1, target_rel_stderr=None, max_seconds=None, **_ignored
+) -> None:
+    """Check estimator settings before anything is probed or rendered.
+
+    Raises
+    ------
+    InputError
+        The first impossible setting, named as its command-line option.
+    """
+    target = target_rel_stderr
+    if isinstance(passes, bool) or not isinstance(passes, int) or passes < MIN_PASSES:
+        raise InputError(f"--passes must be an integer of at least {MIN_PASSES}, got {passes!r}")
+    if isinstance(spp, bool) or not isinstance(spp, int) or spp < passes:
+        raise InputError(f"--spp must be an integer of at least --passes ({passes}), got {spp!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise InputError(f"--seed must be a non-negative integer, got {seed!r}")
+    if target is not None and not (target > 0 and math.isfinite(target)):
+        raise InputError(f"--target-rel-stderr must be positive, got {target!r}")
+    if max_seconds is not None:
+        if target is None:
+            raise InputError("--max-seconds needs --target-rel-stderr")
+        if not max_seconds > 0:
+            raise InputError(f"--max-seconds must be positive, got {max_seconds!r}")
+    if isinstance(max_depth, bool) or not isinstance(max_depth, int):
+        raise InputError(f"--max-depth must be an integer, got {max_depth!r}")
+    if max_depth != -1 and max_depth < SINGLE_DEPTH:
+        raise InputError(f"--max-depth must be -1 or at least {SINGLE_DEPTH}, got {max_depth}")
+
+
+def render_reference(
+    scene: Scene,
+    *,
+    spp: int = 256,
+    passes: int = MIN_PASSES,
+    seed: int = 0,
+    variant: str | None = None,
+    threads: int | None = None,
+    max_depth: int = -1,
+    rr_depth: int = 5,
+    integrator: str = "volpath",
+    crop: bool = True,
+    bricks: str | int = "auto",
+    target_rel_stderr: float | None = None,
+    max_seconds: float | None = None,
+    progress: bool | None = None,
+    probe_cache_dir: Path | None = None,
+) -> ReferenceResult:
+    """Render the Mitsuba reference of a scene: single, multiple and multiple-only scattering.
+
+    Parameters
+    ----------
+    scene : Scene
+        Its ``[ivrom]`` table is ignored (see :func:`reference_scene`).
+    spp : int
+        Samples per pixel in total, split over the passes (at least ``passes``).
+    passes : int
+        ``K ≥ 4`` passes with distinct seeds (:func:`pass_seed`) give the standard errors.
+    seed : int
+        Base seed; the same seed gives the same images.
+    variant : str, optional
+        Mitsuba variant; default :func:`reference.variant.choose_variant`.
+    threads : int, optional
+        DrJit worker threads (``dr.set_thread_count``); default: DrJit's (all cores).
+    max_depth : int
+        The multiple estimator's depth: −1 unbounded (Russian roulette), or a stated cap ≥ 2.
+    rr_depth : int
+        Depth from which Russian roulette may end paths (Mitsuba's default 5).
+    integrator : str
+        ``volpath`` (default, see the module notes) or ``volpathmis``.
+    crop, bricks
+        Medium layout (:func:`reference.translate.plan_layout`); they change speed, not the mean.
+    target_rel_stderr : float, optional
+        Keep adding passes of the same size until :func:`relative_stderr` of every rendered
+        estimator is below this, or ``max_seconds`` (default 600) would be exceeded.
+    max_seconds : float, optional
+        Wall-clock budget for adding passes (only with ``target_rel_stderr``).
+    progress : bool, optional
+        A tqdm bar over passes on stderr; default: only when stderr is a terminal.
+    probe_cache_dir : Path, optional
+        Where the variant probe caches its answer.
+
+    Returns
+    -------
+    ReferenceResult
+
+    Raises
+    ------
+    InputError
+        Impossible parameters or an unusable scene.
+    """
+    validate_settings(spp, passes, seed, max_depth, target_rel_stderr, max_seconds)
+    t_start = time.perf_counter()
+    variant = choose_variant(variant, cache_dir=probe_cache_dir)
+    mi = activate(variant, threads)
+    import drjit as dr
+
+    ref = reference_scene(scene)
+    tr = translate(
+        ref,
+        max_depth=max_depth,
+        rr_depth=rr_depth,
+        integrator=integrator,
+        crop=crop,
+        bricks=bricks,
+    )
+    mi_scene = mi.load_dict(tr.scene_dict)
+    single_integrator = mi.load_dict(integrator_dict(integrator, SINGLE_DEPTH, rr_depth))
+    multiple_integrator = mi_scene.integrator()
+    if tr.albedo_zero:
+        skip_reason = "albedo is zero wherever sigma_t is not: multiple equals single"
+    elif max_depth == SINGLE_DEPTH:
+        skip_reason = "max_depth is 2: multiple equals single"
+    else:
+        skip_reason = None
+    setup_seconds = time.perf_counter() - t_start
+
+    height, width = ref.camera.height, ref.camera.width
+    sizes = _pass_sizes(spp, passes, width * height)
+    acc = {name: _Accumulator() for name in ESTIMATORS}
+    seconds = {"single": 0.0, "multiple": 0.0}
+    seeds: list[int] = []
+    spp_per_pass: list[int] = []
+
+    def run_pass(n: int) -> None:
+        s = pass_seed(seed, len(seeds))
+        t0 = time.perf_counter()
+        single = _render(mi, mi_scene, single_integrator, n, s)
+        t1 = time.perf_counter()
+        seconds["single"] += t1 - t0
+        if skip_reason is None:
+            multiple = _render(mi, mi_scene, multiple_integrator, n, s)
+            seconds["multiple"] += time.perf_counter() - t1
+        else:
+            multiple = single
+        acc["single"].add(single, n)
+        acc["multiple"].add(multiple, n)
+        acc["multiple_only"].add(multiple - single, n)
+        seeds.append(s)
+        spp_per_pass.append(n)
+
+    def current_rel() -> dict[str, float]:
+        names = ("single",) if skip_reason else ("single", "multiple")
+        return {k: relative_stderr(acc[k].mean, acc[k].stderr()) for k in names}
+
+    budget = None
+    if target_rel_stderr is not None:
+        budget = DEFAULT_MAX_SECONDS if max_seconds is None else float(max_seconds)
+    with _progress(len(sizes), progress) as bar:
+        for n in sizes:
+            run_pass(n)
+            bar.update(1)
+        if target_rel_stderr is not None:
+            n = sizes[0]
+            while max(current_rel().values()) > target_rel_stderr:
+                elapsed = time.perf_counter() - t_start
+                per_pass = (seconds["single"] + seconds["multiple"]) / len(seeds)
+                if elapsed + per_pass > budget:
+                    break
+                bar.total += 1
+                run_pass(n)
+                bar.update(1)
+    dr.sync_thread()
+    total = time.perf_counter() - t_start
+    rel = current_rel()
+
+    mean = {k: a.mean.astype(np.float32) for k, a in acc.items()}
+    stderr = {k: a.stderr().astype(np.float32) for k, a in acc.items()}
+    if skip_reason is not None:
+        stderr["multiple_only"] = np.zeros_like(stderr["single"])
+    provenance = {
+        "format": FORMAT_VERSION,
+        "created": datetime.now(UTC).isoformat(timespec="seconds"),
+        "mitsuba": mi.__version__,
+        "drjit": dr.__version__,
+        "variant": variant,
+        "threads": int(dr.thread_count()) if variant.startswith("llvm") else threads,
+        "integrator": integrator,
+        "integrator_note": _INTEGRATOR_NOTE,
+        "spp": int(sum(spp_per_pass)),
+        "spp_requested": int(spp),
+        "passes": len(seeds),
+        "spp_per_pass": spp_per_pass,
+        "seed": int(seed),
+        "seeds": seeds,
+        "max_depth": {"single": SINGLE_DEPTH, "multiple": int(max_depth)},
+        "rr_depth": int(rr_depth),
+        "multiple_rendered": skip_reason is None,
+        "multiple_note": skip_reason or "same seeds as single",
+        "phase": {"type": ref.phase.type, "g": float(ref.phase.g)},
+        "scene_name": scene.name,
+        "scene_hash": ref.content_hash(),
+        "scene_toml": ref.to_toml(),
+        "volume_shape": list(tr.shape_zyx),
+        "image": [int(height), int(width)],
+        "medium": {**tr.summary(), "crop_enabled": bool(crop), "bricks_setting": bricks},
+        "rel_stderr": {"statistic": _STATISTIC, **rel},
+        "target_rel_stderr": target_rel_stderr,
+        "max_seconds": budget,
+        "seconds": {
+            "setup": setup_seconds,
+            "single": seconds["single"],
+            "multiple": seconds["multiple"],
+            "total": total,
+        },
+    }
+    return ReferenceResult(mean=mean, stderr=stderr, provenance=provenance, seconds=total)
+
+
+def _channels(result: ReferenceResult) -> dict[str, np.ndarray]:
+    out: dict[str, np.ndarray] = {}
+    for i, c in enumerate("RGB"):
+        out[c] = result.mean["multiple"][..., i]
+    for name in ESTIMATORS:
+        for i, c in enumerate("RGB"):
+            out[f"{name}.{c}"] = result.mean[name][..., i]
+            out[f"{name}_stderr.{c}"] = result.stderr[name][..., i]
+    return out
+
+
+def write_reference_exr(path: str | Path, result: ReferenceResult) -> None:
+    """Write a reference as one float32 EXR (atomically, via :func:`ivrom.exr.write_exr`).
+
+    Channels: ``R, G, B`` (= multiple), and for each estimator ``single``, ``multiple``,
+    ``multiple_only``: ``NAME.R/G/B`` (mean) and ``NAME_stderr.R/G/B`` (standard error of the
+    mean). The header attribute ``reference`` holds the provenance as a JSON string.
+    """
+    write_exr(path, _channels(result), {"reference": result.provenance})
+
+
+def read_reference_exr(path: str | Path) -> ReferenceResult:
+    """Read an EXR written by :func:`write_reference_exr`.
+
+    Raises
+    ------
+    InputError
+        Unreadable, not an EXR, no ``reference`` provenance, or a channel missing.
+    """
+    channels, header = read_exr(path)
+    provenance = header.get("reference")
+    if not isinstance(provenance, dict):
+        raise InputError(f"EXR file {path}: no 'reference' provenance (not an ivrom reference)")
+    where = f"EXR file {path}"
+    mean = {k: read_rgb(channels, f"{k}.", where=where) for k in ESTIMATORS}
+    stderr = {k: read_rgb(channels, f"{k}_stderr.", where=where) for k in ESTIMATORS}
+    seconds = float(provenance.get("seconds", {}).get("total", 0.0))
+    return ReferenceResult(mean=mean, stderr=stderr, provenance=provenance, seconds=seconds)
+
+
+def as_cached(result: ReferenceResult) -> ReferenceResult:
+    """The same result, marked as returned from the cache."""
+    return replace(result, cached=True)
