@@ -27,6 +27,8 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
+	$(BIN)/ivrom sweep experiments/sweeps/tracking.toml --quick --fresh --out results/tracking-quick
+	$(BIN)/ivrom regress
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

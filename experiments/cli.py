@@ -1,4 +1,4 @@
-"""``ivrom compare`` and ``ivrom metrics``: the comparator's command line."""
+"""``ivrom compare``, ``metrics``, ``bench`` and ``regress``: the comparator's command line."""
 
 from __future__ import annotations
 
@@ -44,6 +44,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     from ivrom.atomic import write_text_atomic
     from ivrom.exr import write_exr
     from reference import write_reference_exr
+    from reference.cli import resolve_reference_flags
 
     scene = scene_from_args(args)
     rows = [r.strip() for r in args.rows.split(",")] if args.rows else None
@@ -54,12 +55,14 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     except OSError as e:
         raise InputError(f"cannot create output folder {out}: {e.strerror or e}") from None
     check_writable(out / "metrics.json")
+    flags = resolve_reference_flags(args, scene)
     comparison = compare(
         scene,
         rows=rows,
-        spp=args.spp,
-        passes=args.passes,
-        seed=args.seed,
+        spp=flags["spp"],
+        passes=flags["passes"],
+        seed=flags["seed"],
+        max_depth=flags["max_depth"],
         cache_dir=args.cache_dir,
         use_cache=not args.no_cache,
         variant=args.variant,
@@ -144,7 +147,7 @@ def _cmd_metrics(args: argparse.Namespace) -> int:
 
 
 def add_experiment_commands(sub) -> None:
-    """Register ``compare`` and ``metrics`` on the ``ivrom`` parser."""
+    """Register ``compare``, ``metrics``, ``bench`` and ``regress`` on the ``ivrom`` parser."""
     from reference.cli import _add_cache_dir
 
     p = sub.add_parser(
@@ -153,9 +156,17 @@ def add_experiment_commands(sub) -> None:
     )
     add_scene_arguments(p, optional=True)
     p.add_argument("--out", help="output folder (default results/SCENE-HASH)")
-    p.add_argument("--spp", type=_positive_int, default=4096, help="reference spp (total)")
-    p.add_argument("--passes", type=_positive_int, default=8, help="independent reference passes")
-    p.add_argument("--seed", type=int, default=0, help="reference seed")
+    p.add_argument(
+        "--spp",
+        type=_positive_int,
+        help="reference spp, total (default: the scene's reference.spp)",
+    )
+    p.add_argument(
+        "--passes",
+        type=_positive_int,
+        help="independent reference passes (default: reference.passes)",
+    )
+    p.add_argument("--seed", type=int, help="reference seed (default: reference.seed)")
     p.add_argument("--rows", help="comma-separated rows (default: all)")
     p.add_argument("--variant", help="Mitsuba variant (default: best that works)")
     p.add_argument("--threads", type=_positive_int, help="DrJit threads")
@@ -163,6 +174,10 @@ def add_experiment_commands(sub) -> None:
     _add_cache_dir(p)
     p.add_argument("--json", action="store_true", help="print metrics.json on stdout")
     p.set_defaults(func=_cmd_compare)
+
+    from experiments.sweep import add_sweep_commands
+
+    add_sweep_commands(sub)
 
     p = sub.add_parser("metrics", help="every metric between two EXR files (reference first)")
     p.add_argument("reference", help="reference EXR (with *_stderr channels for noise floors)")
@@ -176,3 +191,79 @@ def add_experiment_commands(sub) -> None:
     p.add_argument("--test-prefix", default="", help="test channel prefix, e.g. direct.")
     p.add_argument("--json", action="store_true", help="print JSON on stdout")
     p.set_defaults(func=_cmd_metrics)
+
+    p = sub.add_parser(
+        "bench", help="timings: the paper workload, time against error, skipping, scaling"
+    )
+    p.add_argument("--quick", action="store_true", help="a small version (under 3 minutes)")
+    p.add_argument("--out", help="output folder (default results/bench-full or bench-quick)")
+    _add_cache_dir(p)
+    p.add_argument("--json", action="store_true", help="print bench.json on stdout")
+    p.set_defaults(func=_cmd_bench)
+
+    p = sub.add_parser(
+        "regress",
+        help="re-run the stored metric baselines; exit 1 if a metric moved beyond its noise",
+    )
+    p.add_argument("--suite", default="default", help="suite folder name (default: default)")
+    p.add_argument(
+        "--baselines", type=Path, help="folder holding the suites (default: experiments/baselines)"
+    )
+    p.add_argument("--case", action="append", default=[], help="only this case (repeatable)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a key of every case's scene, to see what a change does (not with --update)",
+    )
+    p.add_argument("--update", action="store_true", help="rewrite the baselines, print changes")
+    p.add_argument("--variant", help="Mitsuba variant (default: the baseline's where it works)")
+    p.add_argument("--threads", type=_positive_int, help="DrJit threads")
+    p.add_argument(
+        "--no-cache", action="store_true", help="render every reference anew, store nothing"
+    )
+    _add_cache_dir(p)
+    p.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
+    p.set_defaults(func=_cmd_regress)
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from experiments.bench import PRESETS, run_bench, summary_lines
+
+    cfg = PRESETS["quick" if args.quick else "full"]
+    out = Path(args.out or f"results/bench-{cfg.name}")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InputError(f"cannot create output folder {out}: {e.strerror or e}") from None
+    check_writable(out / "bench.json")
+    data = run_bench(cfg, out, cache_dir=args.cache_dir)
+    if args.json:
+        print(json.dumps(data, indent=2))
+    else:
+        print("\n".join(summary_lines(data)))
+        print(f"wrote {out}/bench.json and PNG plots", file=sys.stderr)
+    return 0
+
+
+def _cmd_regress(args: argparse.Namespace) -> int:
+    from experiments.regress import default_baselines_dir, format_report, run_regress
+
+    root = args.baselines if args.baselines is not None else default_baselines_dir()
+    report = run_regress(
+        root / args.suite,
+        update=args.update,
+        cases=args.case,
+        overrides=args.overrides,
+        cache_dir=args.cache_dir,
+        use_cache=not args.no_cache,
+        variant=args.variant,
+        threads=args.threads,
+    )
+    if args.json:
+        print(json.dumps(report.to_json(), indent=2))
+    else:
+        print("\n".join(format_report(report)))
+    return 1 if report.failed else 0

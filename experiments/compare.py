@@ -165,6 +165,7 @@ def compare(
     spp: int = 1024,
     passes: int = 8,
     seed: int = 0,
+    max_depth: int = -1,
     cache_dir=None,
     use_cache: bool = True,
     variant: str | None = None,
@@ -181,6 +182,8 @@ def compare(
         Row names (default: all of :data:`ROWS`).
     spp, passes, seed : int
         The reference's total samples per pixel, independent passes and seed.
+    max_depth : int
+        Path depth cap of the ``multiple`` estimator (−1: unbounded, with Russian roulette).
     cache_dir, use_cache, variant, threads, progress
         Passed to :func:`reference.reference_cached`.
     mask : ndarray of bool, shape (H, W), optional
@@ -203,6 +206,7 @@ def compare(
         spp=spp,
         passes=passes,
         seed=seed,
+        max_depth=max_depth,
     )
     prepared = prepare(scene)
     absorption = render(scene, "absorption", prepared=prepared).image

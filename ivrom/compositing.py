@@ -4,31 +4,50 @@ Li et al. 2008, §4 (3): absorption + emission, with the direct term lit by the 
 (eqs. 16–18) and the indirect term by the blurred indirect buffer (eqs. 19–20). Front to back
 when the light travels the view's way through the slices, back to front with the over operator
 when it comes from behind (§4 (3)), so the light always propagates from its own side.
+
+Speed (README, Performance): each slab touches only the pixels that can see its non-zero voxels
+(the slice's box, tightened per row band by the first and last non-zero column of its rows:
+Lacroute's transparent runs at both ends of each scanline band), and only rays still open. The
+intermediate image is split into fixed row bands that threads composite side by side: NumPy
+releases the GIL inside its ufuncs, and every pixel depends only on its own ray and on the light
+buffers, which are read-only while the bands run. A ray whose transmittance falls below the
+early-termination threshold is set to exactly zero, so it receives nothing more whichever
+window later covers it: the image does not depend on the number of bands or threads.
 """
 
 from __future__ import annotations
 
+import itertools
+import os
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from tqdm import tqdm
 
-from ivrom.light import LightPropagator, _bracket, _union
-from ivrom.shearwarp import ImagePlane, resample_slice
+from ivrom.light import LightPropagator
+from ivrom.shearwarp import ImagePlane, bilinear
 
-__all__ = ["Channels", "SlabModel", "composite", "shadow_factor"]
+__all__ = [
+    "SlabModel",
+    "SliceSource",
+    "composite",
+    "resolve_threads",
+    "shadow_factor",
+]
+
+#: Upper bound on worker threads (the row bands are few hundred rows).
+MAX_THREADS = 8
+#: A band narrower than this costs more in Python overhead than it saves.
+MIN_BAND_ROWS = 16
 
 
-@dataclass(frozen=True)
-class Channels:
-    """Where each quantity sits in the per-slice channel stack (``None`` = not carried)."""
-
-    sigma: int = 0
-    direct: slice | None = None
-    indirect: slice | None = None
-    light_direct: int | None = None
-    light_indirect: int | None = None
+def resolve_threads(threads: int) -> int:
+    """Worker count for a setting: ``0`` = ``os.cpu_count()``, capped at :data:`MAX_THREADS`."""
+    n = threads if threads > 0 else (os.cpu_count() or 1)
+    return max(1, min(n, MAX_THREADS))
 
 
 @dataclass(frozen=True)
@@ -84,26 +103,71 @@ def shadow_factor(tau_v: np.ndarray, rho: float, from_behind: bool) -> np.ndarra
     return np.exp(-rho * tau_v) * (-np.expm1(-gap * tau_v)) / np.float32(gap)
 
 
+class SliceSource(Protocol):
+    """Where the compositor gets a slab's voxels (implemented in :mod:`ivrom.render`).
+
+    Windows are given in padded slice coordinates (one pad voxel on every side).
+    """
+
+    def slab(self, kappa: float) -> tuple | None:
+        """``(k0, k1, w, box, row_cols)`` for the slab centred at ``κ``: the layout indices of
+        the voxel slices around it, the weight of ``k1``, the non-zero box ``(r0, r1, c0, c1)``
+        (unpadded, inclusive) and the per-row non-zero columns ``(nj, 2)`` (or ``None``);
+        ``None`` when the slab is empty."""
+
+    def sigma(self, k: int, rows: slice, cols: slice) -> np.ndarray:
+        """σ_t of layout slice ``k`` on a padded window, shape (h, w)."""
+
+    def channels(self, k: int, rows: slice, cols: slice) -> dict[str, np.ndarray]:
+        """Per-voxel channels of layout slice ``k`` on a padded window: ``sigma`` (h, w),
+        ``albedo`` (3, h, w) and, as the model needs them, the direct colour's factor
+        ``shade`` (eq. 10's shading, h, w; absent: 1), the indirect colour's factor ``w_i``
+        (h, w; absent: no indirect term) and the light volume's ``light_direct`` and
+        ``light_indirect`` (h, w). The colours are ``albedo · shade`` and ``albedo · w_i``."""
+
+
+_POOLS: dict[int, ThreadPoolExecutor] = {}
+
+
+def _pool(workers: int) -> ThreadPoolExecutor:
+    pool = _POOLS.get(workers)
+    if pool is None:
+        pool = _POOLS[workers] = ThreadPoolExecutor(workers, thread_name_prefix="ivrom-band")
+    return pool
+
+
+@dataclass
+class _Slab:
+    k0: int
+    k1: int
+    w: float
+    box: np.ndarray
+    row_cols: np.ndarray | None
+    y0: int
+    x0: int
+    fy: float
+    fx: float
+    rel: tuple[float, float] | None
+
+
 def composite(
-    stack: np.ndarray,
-    bounds: np.ndarray,
+    source: SliceSource,
     kappa: np.ndarray,
     plane: ImagePlane,
-    channels: Channels,
     model: SlabModel,
     light: LightPropagator | None = None,
     light_plane: ImagePlane | None = None,
     *,
+    threads: int = 1,
+    direct: bool = True,
     progress: bool | None = None,
 ) -> np.ndarray:
     """Composite every slab into the intermediate image.
 
     Parameters
     ----------
-    stack : ndarray, shape (nk, C, nj + 2, ni + 2)
-        Per-voxel channels in slice-frame layout, zero-padded by one pixel in ``j`` and ``i``.
-    bounds : ndarray, shape (nk, 4)
-        Non-zero box of each slice (:func:`~ivrom.shearwarp.slice_bounds`).
+    source : SliceSource
+        The slabs' voxels.
     kappa : ndarray, shape (Q,)
         Slab centres along ``k``, voxel units.
     plane : ImagePlane
@@ -111,114 +175,205 @@ def composite(
     light, light_plane : optional
         The interleaved light buffer and its plane; ``None`` when the light comes from a light
         volume (channels ``light_direct``, ``light_indirect``) or is not needed.
+    threads : int
+        Worker threads (≥ 1); the row bands are as many, and the image is the same for any count.
+    direct : bool
+        Composite the direct term (every model but ``indirect``).
 
     Returns
     -------
     ndarray, shape (7, Hi, Wi), float32
         Direct RGB, indirect RGB (both per unit ``L_g``) and the view transmittance.
     """
-    nk = stack.shape[0]
     out = np.zeros((7, *plane.size), dtype=np.float32)
-    c_direct, c_indirect, t_view = out[0:3], out[3:6], out[6]
-    t_view[...] = 1.0
-    ds_v = np.float32(model.ds_v)
+    out[6] = 1.0
+    hi = plane.size[0]
+    n_bands = max(1, min(threads, hi // MIN_BAND_ROWS))
+    edges = np.linspace(0, hi, n_bands + 1).round().astype(int)
+    bands = [(int(a), int(b)) for a, b in itertools.pairwise(edges)]
+    pool = _pool(n_bands) if n_bands > 1 else None
     order = range(kappa.size - 1, -1, -1) if model.from_behind else range(kappa.size)
     if progress is None:
         progress = sys.stderr.isatty() and kappa.size * out[0].size > 4_000_000
-    bar = tqdm(order, total=kappa.size, desc="slices", disable=not progress, leave=False)
-    for q in bar:
-        kq = float(kappa[q])
-        k0, k1, w = _bracket(kq, nk)
-        box = _union(bounds[k0], bounds[k1]) if w > 0 else bounds[k0]
-        if box[0] < 0:
+    slabs = [(float(kappa[q]), source.slab(float(kappa[q]))) for q in order]
+    light_sigma = {}
+
+    def sigma_on_light(i: int):
+        kq, (k0, k1, w, box, _) = slabs[i]
+        return _light_sigma(source, k0, k1, w, box, light_plane.c(kq))
+
+    bar = tqdm(range(len(slabs)), desc="slices", disable=not progress, leave=False)
+    for i in bar:
+        kq, found = slabs[i]
+        if found is None:
             if light is not None:
                 light.begin(None, (0, 0))
                 light.end()
             continue
-        slab = stack[k0] if w == 0 else stack[k0] * np.float32(1 - w) + stack[k1] * np.float32(w)
+        k0, k1, w, box, row_cols = found
         c_v = plane.c(kq)
+        y0, x0 = int(np.floor(c_v[0])), int(np.floor(c_v[1]))
+        rel = None
         if light is not None:
             c_l = light_plane.c(kq)
-            sig_l, origin_l = resample_slice(slab[channels.sigma : channels.sigma + 1], c_l, box)
-            light.begin(sig_l[0], origin_l)
+            light.begin(*(light_sigma.pop(i, None) or sigma_on_light(i)))
             rel = (c_v[0] - c_l[0], c_v[1] - c_l[1])
-        if not model.from_behind and model.early_termination > 0:
-            box = _alive(box, c_v, t_view, model.early_termination)
-            if box is None:
-                if light is not None:
-                    light.end()
-                continue
-        vals, origin = resample_slice(slab, c_v, box)
-        size = vals.shape[1:]
-        win = (slice(origin[0], origin[0] + size[0]), slice(origin[1], origin[1] + size[1]))
-        tau = vals[channels.sigma] * ds_v
-        alpha = -np.expm1(-tau)
-
-        e_direct = e_indirect = None
-        if channels.direct is not None:
-            if model.shadow == "none":
-                weight = alpha
-            elif light is not None:
-                i_pre = light.direct(rel, origin, size)
-                if model.shadow == "exact":
-                    weight = i_pre * shadow_factor(tau, model.rho, model.from_behind)
-                else:
-                    # Li et al. 2008, eq. (16) as printed: the slab lit by the light before it.
-                    weight = i_pre * alpha
-            else:
-                weight = vals[channels.light_direct] * alpha
-            e_direct = vals[channels.direct] * weight
-        if channels.indirect is not None:
-            p = (
-                light.indirect(rel, origin, size)
-                if light is not None
-                else vals[channels.light_indirect]
-            )
-            # Li et al. 2008, eq. (20): α_now^I C_now^I (1 − O_pre^D) I_post^I I_a^I.
-            alpha_i = -np.expm1(-tau * np.float32(model.sigma_i_ratio))
-            e_indirect = vals[channels.indirect] * (alpha_i * p)
+        st = _Slab(k0, k1, w, box, row_cols, y0, x0, c_v[0] - y0, c_v[1] - x0, rel)
+        if pool is None:
+            _band(source, st, bands[0], out, model, light, direct)
+        else:
+            futures = [pool.submit(_band, source, st, b, out, model, light, direct) for b in bands]
+            if light is not None:
+                # Meanwhile, the next slab's σ_t on the light plane: it reads only the layout.
+                nxt = next((j for j in range(i + 1, len(slabs)) if slabs[j][1] is not None), None)
+                if nxt is not None:
+                    light_sigma[nxt] = sigma_on_light(nxt)
+            for f in futures:
+                f.result()
         if light is not None:
             light.end()
-
-        trans = np.exp(-tau)
-        tv = t_view[win]
-        if model.from_behind:
-            # The over operator, back to front: C ← E + (1 − α) C.
-            if e_direct is not None:
-                c_direct[:, win[0], win[1]] = e_direct + trans * c_direct[:, win[0], win[1]]
-            if e_indirect is not None:
-                c_indirect[:, win[0], win[1]] = e_indirect + trans * c_indirect[:, win[0], win[1]]
-        else:
-            # Li et al. 2008, eqs. (16)–(17): C += (1 − O) E, O += α (1 − O).
-            if e_direct is not None:
-                c_direct[:, win[0], win[1]] += tv * e_direct
-            if e_indirect is not None:
-                c_indirect[:, win[0], win[1]] += tv * e_indirect
-        t_view[win] = tv * trans
     bar.close()
     return out
 
 
-def _alive(
-    box: np.ndarray, c: tuple[float, float], t_view: np.ndarray, threshold: float
-) -> np.ndarray | None:
-    """Shrink a slice's box to the rows and columns whose rays are still open (early ray
-    termination, Lacroute 1994, reduced to a box); ``None`` when every ray it touches stopped."""
+def _light_sigma(source: SliceSource, k0: int, k1: int, w: float, box, c_l):
+    """The slab's σ_t resampled into the light plane over its box, and the window's origin."""
     r0, r1, c0, c1 = (int(x) for x in box)
-    y0, x0 = int(np.floor(c[0])), int(np.floor(c[1]))
-    b0, a0 = r0 - 1 - y0, c0 - 1 - x0
-    open_ = t_view[b0 : b0 + r1 - r0 + 2, a0 : a0 + c1 - c0 + 2] >= threshold
-    rows = np.flatnonzero(open_.any(axis=1))
-    if rows.size == 0:
-        return None
-    cols = np.flatnonzero(open_.any(axis=0))
-    # Window row b reads source rows b + y0 + 1 and b + y0 + 2: keep the box rows that feed the
-    # open window rows, and never shrink below the original box.
-    return np.array(
-        [
-            max(r0, r0 + rows[0] - 1),
-            min(r1, r0 + rows[-1]),
-            max(c0, c0 + cols[0] - 1),
-            min(c1, c0 + cols[-1]),
-        ]
-    )
+    yl, xl = int(np.floor(c_l[0])), int(np.floor(c_l[1]))
+    fy, fx = c_l[0] - yl, c_l[1] - xl
+    rows = slice(r0, r1 + 2 + (fy != 0.0))
+    cols = slice(c0, c1 + 2 + (fx != 0.0))
+    sig = source.sigma(k0, rows, cols)
+    if w > 0:
+        sig = sig * np.float32(1 - w) + source.sigma(k1, rows, cols) * np.float32(w)
+    return bilinear(sig, fy, fx), (r0 - 1 - yl, c0 - 1 - xl)
+
+
+def _band(source, st: _Slab, band, out, model: SlabModel, light, direct: bool) -> None:
+    """Composite one slab into the output rows ``band = (b_lo, b_hi)``."""
+    r0, r1, c0, c1 = (int(x) for x in st.box)
+    y0, x0 = st.y0, st.x0
+    # Output pixel b reads voxel rows b + y0 and b + y0 + 1 (unpadded): the box's pixels.
+    lo, hi = max(band[0], r0 - 1 - y0), min(band[1], r1 - y0 + 1)
+    if lo >= hi:
+        return
+    if st.row_cols is not None:
+        s_lo, s_hi = max(r0, lo + y0), min(r1, hi + y0)
+        rc = st.row_cols[s_lo : s_hi + 1]
+        valid = rc[:, 0] >= 0
+        if not valid.any():
+            return
+        c0, c1 = int(rc[valid, 0].min()), int(rc[valid, 1].max())
+    a_lo, a_hi = c0 - 1 - x0, c1 - x0 + 1
+    t_view = out[6]
+    if not model.from_behind and model.early_termination > 0:
+        tv = t_view[lo:hi, a_lo:a_hi]
+        dead = tv < np.float32(model.early_termination)
+        if dead.any():
+            # Stopped rays get exactly zero transmittance: nothing reaches them any more,
+            # whichever window covers them later, so bands and threads cannot change the image.
+            np.putmask(tv, dead, np.float32(0.0))
+            alive = ~dead
+            rows = np.flatnonzero(alive.any(axis=1))
+            if rows.size == 0:
+                return
+            cols = np.flatnonzero(alive.any(axis=0))
+            lo, hi = lo + int(rows[0]), lo + int(rows[-1]) + 1
+            a_lo, a_hi = a_lo + int(cols[0]), a_lo + int(cols[-1]) + 1
+    fy, fx = st.fy, st.fx
+    prow = slice(lo + y0 + 1, hi + y0 + 1 + (fy != 0.0))
+    pcol = slice(a_lo + x0 + 1, a_hi + x0 + 1 + (fx != 0.0))
+    ch = source.channels(st.k0, prow, pcol)
+    if st.w == 0 and fy == 0.0 and fx == 0.0:
+        # One voxel slice, no shift: the colours stay factored, albedo times a scalar.
+        vals = dict(ch)
+        vals["direct"] = (ch["albedo"], ch.get("shade")) if direct else None
+        vals["indirect"] = (ch["albedo"], ch["w_i"]) if "w_i" in ch else None
+    else:
+        # Pre-classified: colours per voxel first, then interpolated (DESIGN.md §1).
+        ch = _colours(ch, direct)
+        if st.w > 0:
+            w = np.float32(st.w)
+            other = _colours(source.channels(st.k1, prow, pcol), direct)
+            ch = {k: ch[k] * (np.float32(1.0) - w) + other[k] * w for k in ch}
+        vals = {k: bilinear(a, fy, fx) for k, a in ch.items()}
+        vals["direct"] = (vals["direct"], None) if direct else None
+        vals["indirect"] = (vals["indirect"], None) if "indirect" in vals else None
+    _emit(vals, (lo, hi, a_lo, a_hi), st, out, model, light)
+
+
+def _colours(ch: dict[str, np.ndarray], direct: bool) -> dict[str, np.ndarray]:
+    """The per-voxel colours ``albedo · shade`` and ``albedo · w_i`` of a window's channels."""
+    out = {k: v for k, v in ch.items() if k not in ("albedo", "shade", "w_i")}
+    albedo = ch["albedo"]
+    if direct:
+        shade = ch.get("shade")
+        out["direct"] = albedo if shade is None else np.multiply(albedo, shade, dtype=np.float32)
+    if "w_i" in ch:
+        out["indirect"] = np.multiply(albedo, ch["w_i"], dtype=np.float32)
+    return out
+
+
+def _emit(vals, win, st: _Slab, out, model: SlabModel, light) -> None:
+    """Eqs. (16)–(20) on one window: emission, the light it receives, and the view's
+    attenuation, with in-place ufuncs."""
+    lo, hi, a_lo, a_hi = win
+    rows, cols = slice(lo, hi), slice(a_lo, a_hi)
+    size = (hi - lo, a_hi - a_lo)
+    origin = (lo, a_lo)
+    neg_tau = np.multiply(vals["sigma"], np.float32(-model.ds_v), dtype=np.float32)
+    tv = out[6, rows, cols]
+    behind = model.from_behind
+    trans = np.exp(neg_tau)
+    col = vals.get("direct")
+    if col is not None:
+        # weight · (−1) / scale: expm1 gives −α, kept negative until one scalar multiply.
+        if model.shadow == "none":
+            weight, scale = np.expm1(neg_tau), -1.0
+        elif light is not None:
+            i_pre = light.direct(st.rel, origin, size)
+            if model.shadow == "exact" and not behind:
+                weight = np.multiply(neg_tau, np.float32(1.0 + model.rho))
+                np.expm1(weight, out=weight)
+                scale = -1.0 / (1.0 + model.rho)
+            elif model.shadow == "exact":
+                weight = shadow_factor(-neg_tau, model.rho, True)
+                scale = 1.0
+            else:
+                # Li et al. 2008, eq. (16) as printed: the slab lit by the light before it.
+                weight, scale = np.expm1(neg_tau), -1.0
+            weight *= i_pre
+        else:
+            weight = np.expm1(neg_tau)
+            weight *= vals["light_direct"]
+            scale = -1.0
+        weight *= np.float32(scale)
+        _accumulate(out[0:3], rows, cols, col, weight, tv, trans, behind)
+    col = vals.get("indirect")
+    if col is not None:
+        p = light.indirect(st.rel, origin, size) if light is not None else vals["light_indirect"]
+        # Li et al. 2008, eq. (20): α_now^I C_now^I (1 − O_pre^D) I_post^I I_a^I.
+        alpha_i = np.multiply(neg_tau, np.float32(model.sigma_i_ratio))
+        np.expm1(alpha_i, out=alpha_i)
+        alpha_i *= p
+        np.negative(alpha_i, out=alpha_i)
+        _accumulate(out[3:6], rows, cols, col, alpha_i, tv, trans, behind)
+    tv *= trans
+
+
+def _accumulate(acc, rows, cols, colour, weight, tv, trans, behind: bool) -> None:
+    """``C += (1 − O) E`` front to back (eqs. 16–17), or ``C ← E + (1 − α) C`` back to front
+    (the over operator), with ``E = base · factor · weight`` for ``colour = (base, factor)``."""
+    base, factor = colour
+    if factor is not None:
+        weight *= factor
+    if not behind:
+        weight *= tv
+    tmp = np.empty_like(weight)
+    for c in range(3):
+        dst = acc[c, rows, cols]
+        np.multiply(base[c], weight, out=tmp)
+        if behind:
+            dst *= trans
+        dst += tmp
+

@@ -18,6 +18,7 @@ import numpy as np
 __all__ = [
     "View",
     "VolumeGeometry",
+    "camera_frame",
     "make_view",
     "mitsuba_transforms",
     "rotation_x",
@@ -40,20 +41,39 @@ def rotation_y(angle_deg: float) -> np.ndarray:
     return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
 
 
-def view_direction(alpha_deg: float, beta_deg: float) -> np.ndarray:
-    """The direction camera rays travel, from the paper's view angles.
+def camera_frame(alpha_deg: float, beta_deg: float) -> tuple[np.ndarray, np.ndarray]:
+    """The camera's ray direction and up vector from the paper's view angles.
 
-    Li et al. 2008, §5: the default view ``(0, 0, -1)`` rotated by α about X, then by β about Y
-    (the paper's experiments use α = −90°, β = 0°, 30°, …).
+    Li et al. 2008, §5: the line of sight is rotated by α about X, then by β about Y. The rotations
+    are the camera's own (intrinsic): the whole camera frame — view ``(0, 0, −1)``, up ``(0, 1, 0)``
+    — turns by ``R = R_x(α) R_y(β)``. Read as two rotations about the fixed world axes, β would do
+    nothing at the paper's α = −90° (the view would lie along Y), and its twelve views
+    β = 0°, 30°, …, 330° would be one; read as the camera's own, they circle the volume's z axis,
+    a turntable, with up fixed on that axis.
+
+    Returns
+    -------
+    d_v, up : ndarray, shape (3,)
+        Unit vectors, world ``(x, y, z)``.
+    """
+    rot = rotation_x(alpha_deg) @ rotation_y(beta_deg)
+    out = []
+    for v in (np.array([0.0, 0.0, -1.0]), np.array([0.0, 1.0, 0.0])):
+        d = rot @ v
+        d[np.abs(d) < 1e-15] = 0.0
+        out.append(d / np.linalg.norm(d))
+    return out[0], out[1]
+
+
+def view_direction(alpha_deg: float, beta_deg: float) -> np.ndarray:
+    """The direction camera rays travel, from the paper's view angles (see :func:`camera_frame`).
 
     Returns
     -------
     ndarray, shape (3,)
         Unit vector, world ``(x, y, z)``.
     """
-    d = rotation_y(beta_deg) @ rotation_x(alpha_deg) @ np.array([0.0, 0.0, -1.0])
-    d[np.abs(d) < 1e-15] = 0.0
-    return d / np.linalg.norm(d)
+    return camera_frame(alpha_deg, beta_deg)[0]
 
 
 @dataclass(frozen=True)

@@ -51,7 +51,8 @@ class LightPropagator:
     """Direct and indirect light buffers on one light image plane.
 
     Per slab: :meth:`begin` with the slab's extinction resampled into the light plane, then any
-    number of reads (:meth:`direct`, :meth:`indirect`), then :meth:`end` to attenuate.
+    number of reads (:meth:`direct`, :meth:`indirect`; they only read, so threads may share
+    them), then :meth:`end` to attenuate.
 
     Parameters
     ----------
@@ -84,23 +85,23 @@ class LightPropagator:
         self.indirect_post = indirect_post
         self.I_cur = np.ones(plane.size, dtype=np.float32) if indirect else None
         self._window = None
+        self._att_I = None
 
     def begin(self, sigma_l: np.ndarray | None, origin: tuple[int, int]) -> None:
         """Start a slab whose extinction on the light plane is ``sigma_l`` at pixel ``origin``
         (``None`` for an empty slab)."""
         self._window = None
         if sigma_l is None:
-            self._I_post = self.I_cur
             return
         b0, a0 = origin
         h, w = sigma_l.shape
         self._window = (slice(b0, b0 + h), slice(a0, a0 + w))
-        tau_l = sigma_l * self.ds_l
-        self._att_T = np.exp(-tau_l)
+        self._origin = (b0, a0)
+        neg_tau = np.multiply(sigma_l, -self.ds_l, dtype=np.float32)
         if self.has_indirect:
             # Li et al. 2008, eq. (19): I_post = I_pre (1 − α_i), α_i from σ_i on the light path.
-            self._I_post = self.I_cur.copy()
-            self._I_post[self._window] *= np.exp(-tau_l * self.ratio)
+            self._att_I = np.exp(neg_tau * self.ratio)
+        self._att_T = np.exp(neg_tau, out=neg_tau)
 
     def direct(self, c: tuple[float, float], origin: tuple[int, int], size: tuple[int, int]):
         """Direct light before this slab (``I_pre^D``) at plane position ``(b + c_j, a + c_i)``
@@ -112,13 +113,24 @@ class LightPropagator:
         y0 = origin[0] + int(np.floor(c[0]))
         x0 = origin[1] + int(np.floor(c[1]))
         h, w = size[0] + 1, size[1] + 1
-        rows = slice(y0 - 1, y0 + h + 1)
-        cols = slice(x0 - 1, x0 + w + 1)
-        i_post = self._I_post[rows, cols]
+        r_lo, c_lo = y0 - 1, x0 - 1
+        rows = slice(r_lo, y0 + h + 1)
+        cols = slice(c_lo, x0 + w + 1)
+        i_cur = self.I_cur[rows, cols]
+        i_post = i_cur.copy()
+        if self._window is not None:
+            # I_post = I_cur attenuated by this slab, only where the slab lies.
+            wr, wc = self._window
+            b0, b1 = max(wr.start, r_lo), min(wr.stop, rows.stop)
+            a0, a1 = max(wc.start, c_lo), min(wc.stop, cols.stop)
+            if b0 < b1 and a0 < a1:
+                i_post[b0 - r_lo : b1 - r_lo, a0 - c_lo : a1 - c_lo] *= self._att_I[
+                    b0 - wr.start : b1 - wr.start, a0 - wc.start : a1 - wc.start
+                ]
         # Li et al. 2008, §4 (3)–(4): the next slice's buffer holds I_post until it becomes the
         # current one, so I_a averages I_post at the position with I_cur around it.
-        i_a = six_mean(i_post, self.I_cur[rows, cols])
-        factor = i_a * i_post[1:-1, 1:-1] if self.indirect_post else i_a
+        i_a = six_mean(i_post, i_cur)
+        factor = np.multiply(i_a, i_post[1:-1, 1:-1], out=i_a) if self.indirect_post else i_a
         local = (c[0] - (y0 - origin[0]), c[1] - (x0 - origin[1]))
         return read_bilinear(factor, local, (0, 0), size)
 
@@ -126,8 +138,9 @@ class LightPropagator:
         """Attenuate the buffers by the slab (eqs. 18–19) and move to the next slab (§4 (4))."""
         if self._window is not None:
             self.T[self._window] *= self._att_T
-        if self.has_indirect:
-            self.I_cur = self._I_post
+            if self.has_indirect:
+                self.I_cur[self._window] *= self._att_I
+        self._window = None
 
 
 @dataclass(frozen=True)
@@ -157,25 +170,34 @@ def light_volume(
     shadow: str,
     indirect: bool,
     indirect_post: bool,
+    layout=None,
 ) -> LightVolume:
     """Sweep the volume along the light's own principal axis and store the light per voxel.
 
     Parameters
     ----------
-    sigma_t : ndarray, shape (nz, ny, nx)
-        Extinction, 1 / world unit.
+    sigma_t : ndarray, shape (nz, ny, nx) or None
+        Extinction, 1 / world unit (``None`` when ``layout`` is given).
     d_l : ndarray, shape (3,)
         Unit travel direction of the light, world ``(x, y, z)``.
     shadow : str
         ``exact``: transmittance at the voxel centre (attenuated inside its own slab);
         ``paper``: the light before the slab (eq. 16's ``I_pre``).
+    layout : AxisLayout, optional
+        The classified layout of the light's principal axis (its padded σ_t and slice boxes).
     """
     fac = factorize(geometry, d_l)
     nk, nj, ni = fac.shape
-    sig = fac.arrange(sigma_t)
-    padded = np.zeros((nk, 1, nj + 2, ni + 2), dtype=np.float32)
-    padded[:, 0, 1:-1, 1:-1] = sig
-    bounds = slice_bounds(sig > 0)
+    if layout is not None:
+        base = layout.sigma[::-1] if fac.flip else layout.sigma
+        padded = base[:, None]
+        bounds = layout.bounds[::-1] if fac.flip else layout.bounds
+        sig = base[:, 1:-1, 1:-1]
+    else:
+        sig = fac.arrange(sigma_t)
+        padded = np.zeros((nk, 1, nj + 2, ni + 2), dtype=np.float32)
+        padded[:, 0, 1:-1, 1:-1] = sig
+        bounds = slice_bounds(sig > 0)
     kappa, h = sample_positions(nk, sample_spacing)
     plane = ImagePlane.covering(fac.shear, nj, ni, kappa)
     prop = LightPropagator(
@@ -206,7 +228,8 @@ def light_volume(
         for k in np.flatnonzero(slab_of == q):
             t_pre = prop.direct(read_c, (0, 0), (nj, ni))
             if shadow == "exact":
-                t_pre = t_pre * np.exp(-sig[k] * (ds_l * np.float32(depth_in[k])))
+                depth = ds_l * np.float32(depth_in[k])
+                t_pre = t_pre * np.exp(-sig[k].astype(np.float32) * depth)
             direct[k] = t_pre
             if indirect:
                 ind[k] = prop.indirect(read_c, (0, 0), (nj, ni))

@@ -21,39 +21,72 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ivrom.classification import (
-    Classified,
-    classify,
-    direct_weight,
-    gradient,
-    indirect_weight,
-    shading_factor,
+    AxisLayout,
+    add_gradients,
+    as_float32,
+    build_layout,
+    coarsen_layout,
+    slice_shading,
 )
-from ivrom.compositing import Channels, SlabModel, composite
+from ivrom.compositing import SlabModel, composite, resolve_threads
 from ivrom.errors import InputError
 from ivrom.frames import VolumeGeometry
-from ivrom.light import LightPropagator, LightVolume, light_volume
+from ivrom.light import LightPropagator, LightVolume, _bracket, _union, light_volume
 from ivrom.phase import cos_scattering_angle, phase_value
-from ivrom.scene import Scene
-from ivrom.shearwarp import ImagePlane, factorize, sample_positions, slice_bounds, warp
+from ivrom.scene import Scene, Transfer
+from ivrom.shearwarp import ImagePlane, factorize, sample_positions, warp
 from ivrom.volume import load_volume
 
-__all__ = ["MODELS", "Prepared", "Rendering", "choose_light_mode", "prepare", "render"]
+__all__ = [
+    "MODELS",
+    "FastPaths",
+    "Prepared",
+    "Rendering",
+    "choose_light_mode",
+    "prepare",
+    "render",
+]
 
 MODELS = ("absorption", "blinn-phong", "direct", "indirect", "ivrom")
 
 
+@dataclass(frozen=True)
+class FastPaths:
+    """Work the renderer skips because it cannot change the image; each can be turned off to
+    measure what it buys (``ivrom bench``) and to check that it changes nothing
+    (``tests/test_fastpaths.py``).
+
+    Attributes
+    ----------
+    empty_space : bool
+        Composite each slab only over its non-zero box, narrowed per row band to the first and
+        last non-zero columns, and skip empty slabs (transparent-voxel skipping).
+    zero_weight : bool
+        No gradients or shading when ``w_direct = 0``, no indirect buffer when
+        ``w_indirect = 0``.
+    reuse_light_volume : bool
+        Keep light volumes in :class:`Prepared` for the next view under the same light.
+    """
+
+    empty_space: bool = True
+    zero_weight: bool = True
+    reuse_light_volume: bool = True
+
+
 @dataclass
 class Prepared:
-    """Per-volume work shared by every view: classification, gradients, light volumes.
+    """Per-volume work shared by every view: classified layouts per principal axis and light
+    volumes.
 
     Attributes
     ----------
     v : ndarray, shape (nz, ny, nx)
         Scalar values.
-    classified : Classified
-        σ_t, albedo, σ_i per voxel.
-    grad : ndarray, shape (nz, ny, nx, 3) or None
-        ∇v in world units, computed on first use (only models with surface shading need it).
+    transfer : Transfer
+        The classification they were prepared for.
+    layouts : dict
+        :class:`~ivrom.classification.AxisLayout` by ``(axis, storage, m)``: σ_t, albedo and
+        (on first use) gradients, laid out for views along that principal axis.
     light_volumes : dict
         Light volumes by light direction and settings: they do not depend on the view.
     seconds : float
@@ -61,22 +94,46 @@ class Prepared:
     """
 
     v: np.ndarray
-    classified: Classified
+    transfer: Transfer
     geometry: VolumeGeometry
     spacing: tuple[float, float, float]
-    grad: np.ndarray | None = None
-    grad_norm: np.ndarray | None = None
+    layouts: dict = field(default_factory=dict)
     light_volumes: dict = field(default_factory=dict)
     seconds: float = 0.0
+    _v_range: tuple[float, float] | None = None
 
-    def gradients(self) -> tuple[np.ndarray, np.ndarray]:
-        """∇v (world ``(x, y, z)`` order) and ``|∇v|``, computed once."""
-        if self.grad is None:
-            t0 = time.perf_counter()
-            self.grad = gradient(self.v, self.spacing)
-            self.grad_norm = np.linalg.norm(self.grad, axis=-1).astype(np.float32)
-            self.seconds += time.perf_counter() - t0
-        return self.grad, self.grad_norm
+    def layout(
+        self,
+        axis: int,
+        storage: str = "float32",
+        m: int = 1,
+        *,
+        gradients: bool = False,
+        threads: int = 0,
+    ) -> AxisLayout:
+        """The layout for views along world ``axis`` (built once, gradients on demand)."""
+        t0 = time.perf_counter()
+        workers = resolve_threads(threads)
+        base = self.layouts.get((axis, storage, 1))
+        if base is None:
+            base = build_layout(self.v, self.transfer, self.spacing, axis, storage, workers)
+            self.layouts[(axis, storage, 1)] = base
+        if gradients and base.grad is None:
+            add_gradients(base, workers)
+        out = base
+        if m != 1:
+            out = self.layouts.get((axis, storage, m))
+            if out is None or (gradients and out.grad is None):
+                out = coarsen_layout(base, m)
+                self.layouts[(axis, storage, m)] = out
+        self.seconds += time.perf_counter() - t0
+        return out
+
+    def value_range(self) -> tuple[float, float]:
+        """``(min(v, 0), max v)``: the span that scales ``w_I`` (:func:`indirect_weight`)."""
+        if self._v_range is None:
+            self._v_range = (min(float(self.v.min()), 0.0), float(self.v.max()))
+        return self._v_range
 
 
 @dataclass(frozen=True)
@@ -109,9 +166,11 @@ _PREPARED: dict[tuple, Prepared] = {}
 
 
 def prepare(scene: Scene) -> Prepared:
-    """Classify the scene's volume once (cached by volume and transfer function).
+    """The scene's volume, ready for views (cached by volume and transfer function).
 
     Li et al. 2008, §4 (1)–(2): the transfer function becomes per-voxel tables before any view.
+    Layouts are classified per principal axis on first use (:meth:`Prepared.layout`), so a
+    volume seen along one axis is classified once, in the layout its slices are read in.
     """
     t0 = time.perf_counter()
     v = load_volume(scene)
@@ -119,9 +178,10 @@ def prepare(scene: Scene) -> Prepared:
     hit = _PREPARED.get(key)
     if hit is not None and hit.v is v:
         return hit
-    classified = classify(v, scene.transfer)
     geometry = scene.geometry(v.shape)
-    prepared = Prepared(v=v, classified=classified, geometry=geometry, spacing=scene.volume.spacing)
+    prepared = Prepared(
+        v=v, transfer=scene.transfer, geometry=geometry, spacing=scene.volume.spacing
+    )
     prepared.seconds = time.perf_counter() - t0
     if len(_PREPARED) > 4:
         _PREPARED.clear()
@@ -153,7 +213,12 @@ def choose_light_mode(scene: Scene, geometry: VolumeGeometry) -> str:
 
 
 def render(
-    scene: Scene, model: str = "ivrom", *, prepared: Prepared | None = None, progress=None
+    scene: Scene,
+    model: str = "ivrom",
+    *,
+    prepared: Prepared | None = None,
+    progress=None,
+    fast: FastPaths | None = None,
 ) -> Rendering:
     """Render one IVROM image of the scene.
 
@@ -163,7 +228,9 @@ def render(
     model : str
         One of :data:`MODELS`.
     prepared : Prepared, optional
-        Reuse another render's classification and light volumes (same volume and transfer).
+        Reuse another render's layouts and light volumes (same volume and transfer).
+    fast : FastPaths, optional
+        Which exact shortcuts to take (default: all).
 
     Returns
     -------
@@ -171,6 +238,7 @@ def render(
     """
     if model not in MODELS:
         raise InputError(f"unknown model {model!r} (choose from {', '.join(MODELS)})")
+    fast = fast or FastPaths()
     prepared = prepared or prepare(scene)
     pre_before = prepared.seconds
     t0 = time.perf_counter()
@@ -178,54 +246,34 @@ def render(
     geometry = prepared.geometry
     view = scene.view(geometry)
     d_v, d_l = view.d_v, scene.light_direction
-    cls = prepared.classified
 
     lit = model in ("direct", "ivrom")
-    shaded = model in ("blinn-phong", "direct", "ivrom") and settings.w_direct > 0
-    want_indirect = model in ("indirect", "ivrom") and settings.w_indirect > 0
+    shaded = model in ("blinn-phong", "direct", "ivrom") and (
+        settings.w_direct > 0 or not fast.zero_weight
+    )
+    want_indirect = model in ("indirect", "ivrom") and (
+        settings.w_indirect > 0 or not fast.zero_weight
+    )
     want_direct = model != "indirect"
     needs_light = lit or want_indirect
     light_mode = choose_light_mode(scene, geometry) if needs_light else "none"
 
     fac = factorize(geometry, d_v)
-    nk, nj, ni = fac.shape
+    m = round(1.0 / settings.intermediate_scale)
+    layout = prepared.layout(
+        fac.axis, settings.storage, m, gradients=shaded, threads=settings.threads
+    )
+    nk, nj, ni = layout.shape
     kappa, h = sample_positions(nk, settings.sample_spacing)
 
-    # Per-voxel channels, laid out in the view's slice frame: σ_t, then the colours that the
-    # model emits (albedo times eq. 10's shading, and w_I times albedo for eq. 12).
-    layers = [cls.sigma_t[..., None]]
-    nxt = 1
-    ch_direct = ch_indirect = ch_ld = ch_li = None
-    if want_direct:
-        colour = cls.albedo
-        if shaded:
-            grad, grad_norm = prepared.gradients()
-            w_d = direct_weight(grad_norm, settings.w_direct)
-            colour = (
-                colour
-                * shading_factor(grad, w_d, -d_l, -d_v, settings.specular_exponent)[..., None]
-            )
-        layers.append(colour)
-        ch_direct, nxt = slice(nxt, nxt + 3), nxt + 3
-    if want_indirect:
-        w_i = indirect_weight(prepared.v, settings.w_indirect)
-        layers.append(cls.albedo * w_i[..., None])
-        ch_indirect, nxt = slice(nxt, nxt + 3), nxt + 3
-
-    light = light_plane = None
+    light = light_plane = lv_layout = None
     from_behind = False
     if light_mode == "volume":
-        lv = _light_volume(prepared, scene, lit=lit, indirect=want_indirect)
-        if lit:
-            layers.append(lv.direct[..., None])
-            ch_ld, nxt = nxt, nxt + 1
-        if want_indirect:
-            layers.append(lv.indirect[..., None])
-            ch_li, nxt = nxt, nxt + 1
+        lv_layout = _light_layout(prepared, scene, fac.axis, m, fast, lit, want_indirect)
     elif light_mode == "interleaved":
         l_vox = fac.direction_in(geometry, d_l)
         from_behind = bool(l_vox[2] < 0)
-        shear_l = (float(l_vox[1] / l_vox[2]), float(l_vox[0] / l_vox[2]))
+        shear_l = (float(l_vox[1] / l_vox[2]) / m, float(l_vox[0] / l_vox[2]) / m)
         light_plane = ImagePlane.covering(shear_l, nj, ni, kappa)
         ds_l = geometry.spacing_xyz[fac.axis] / abs(d_l[fac.axis]) * h
         light = LightPropagator(
@@ -236,20 +284,27 @@ def render(
             indirect_post=settings.indirect_post,
         )
 
-    stack = np.zeros((nk, nxt, nj + 2, ni + 2), dtype=np.float32)
-    start = 0
-    for layer in layers:
-        n = layer.shape[-1]
-        stack[:, start : start + n, 1:-1, 1:-1] = np.moveaxis(fac.arrange(layer), -1, 1)
-        start += n
-    # Mitsuba clamps grid lookups to the edge voxels inside its box (DESIGN.md §4): colours and
-    # light keep their edge values into the pad, while σ_t falls to zero there.
-    stack[:, 1:, 0, :] = stack[:, 1:, 1, :]
-    stack[:, 1:, -1, :] = stack[:, 1:, -2, :]
-    stack[:, 1:, :, 0] = stack[:, 1:, :, 1]
-    stack[:, 1:, :, -1] = stack[:, 1:, :, -2]
-    bounds = slice_bounds(fac.arrange(cls.sigma_t) > 0)
-    plane = ImagePlane.covering(fac.shear, nj, ni, kappa)
+    shading = None
+    if shaded and want_direct:
+        peak = layout.grad_peak
+        c = settings.w_direct * layout.grad_scale / peak if peak > 0 else 0.0
+        shading = (c, -d_l, -d_v, settings.specular_exponent)
+    w_i = None
+    if want_indirect:
+        lo, top = prepared.value_range()
+        span = top - lo
+        w_i = (lo, settings.w_indirect / span if span > 0 else 0.0)
+    source = _Source(
+        layout,
+        flip=fac.flip,
+        direct=want_direct,
+        shading=shading,
+        indirect=w_i,
+        light=lv_layout,
+        lit=lit,
+        empty_space=fast.empty_space,
+    )
+    plane = ImagePlane.covering((fac.shear[0] / m, fac.shear[1] / m), nj, ni, kappa)
     ds_v = fac.ds_world * h
     rho = 0.0
     if light_mode == "interleaved":
@@ -262,13 +317,18 @@ def render(
         from_behind=from_behind,
         early_termination=settings.early_termination,
     )
-    chans = Channels(
-        sigma=0, direct=ch_direct, indirect=ch_indirect, light_direct=ch_ld, light_indirect=ch_li
-    )
     inter = composite(
-        stack, bounds, kappa, plane, chans, slab, light, light_plane, progress=progress
+        source,
+        kappa,
+        plane,
+        slab,
+        light,
+        light_plane,
+        threads=resolve_threads(settings.threads),
+        direct=want_direct,
+        progress=progress,
     )
-    img = warp(inter[:6], plane, fac, geometry, view)
+    img = warp(inter[:6], plane, fac, geometry, view, scale=m)
 
     l_g = np.asarray(scene.light.irradiance, dtype=np.float32) * np.float32(
         phase_value(scene.phase.type, scene.phase.g, cos_scattering_angle(d_l, d_v))
@@ -287,7 +347,97 @@ def render(
     )
 
 
-def _light_volume(prepared: Prepared, scene: Scene, *, lit: bool, indirect: bool) -> LightVolume:
+class _Source:
+    """The view's slabs, read from an :class:`AxisLayout` (see
+    :class:`ivrom.compositing.SliceSource`): per-voxel colours are made on each window just
+    before it is resampled, so view-dependent shading costs only the pixels composited."""
+
+    def __init__(
+        self,
+        layout: AxisLayout,
+        *,
+        flip: bool,
+        direct: bool,
+        shading: tuple | None,
+        indirect: tuple[float, float] | None,
+        light: dict | None,
+        lit: bool,
+        empty_space: bool,
+    ):
+        self.L = layout
+        self.flip = flip
+        self.direct = direct
+        self.shading = shading
+        self.indirect = indirect
+        self.light = light
+        self.lit = lit
+        self.empty_space = empty_space
+        nk, nj, ni = layout.shape
+        self.nk = nk
+        self._full = np.array([0, nj - 1, 0, ni - 1])
+
+    def _index(self, k: int) -> int:
+        return self.L.shape[0] - 1 - k if self.flip else k
+
+    def slab(self, kappa: float):
+        k0, k1, w = _bracket(kappa, self.nk)
+        a0, a1 = self._index(k0), self._index(k1)
+        if not self.empty_space:
+            return a0, a1, w, self._full, None
+        bounds = self.L.bounds
+        box = _union(bounds[a0], bounds[a1]) if w > 0 else bounds[a0]
+        if box[0] < 0:
+            return None
+        rc = self.L.row_cols[a0]
+        if w > 0:
+            rc1 = self.L.row_cols[a1]
+            lo = np.where(rc[:, 0] < 0, rc1[:, 0], rc[:, 0])
+            lo = np.where(rc1[:, 0] < 0, lo, np.minimum(lo, rc1[:, 0]))
+            hi = np.maximum(rc[:, 1], rc1[:, 1])
+            rc = np.stack([lo, hi], axis=1)
+        return a0, a1, w, box, rc
+
+    def sigma(self, k: int, rows: slice, cols: slice) -> np.ndarray:
+        return as_float32(self.L.sigma[k, rows, cols], signed=False)
+
+    def channels(self, k: int, rows: slice, cols: slice) -> dict[str, np.ndarray]:
+        L = self.L
+        out = {
+            "sigma": as_float32(L.sigma[k, rows, cols], signed=False),
+            "albedo": as_float32(L.albedo[k, :, rows, cols], signed=False),
+        }
+        if self.direct and self.shading is not None:
+            c, to_light, to_viewer, n = self.shading
+            out["shade"] = slice_shading(L.grad[k, :, rows, cols], c, to_light, to_viewer, n)
+        if self.indirect is not None:
+            lo, scale = self.indirect
+            w = np.subtract(_clamped(L.v[k], rows, cols), np.float32(lo), dtype=np.float32)
+            w *= np.float32(scale)
+            np.clip(w, 0.0, 1.0, out=w)
+            out["w_i"] = w
+        if self.light is not None:
+            if self.lit:
+                out["light_direct"] = as_float32(self.light["direct"][k, rows, cols], signed=False)
+            if self.indirect is not None:
+                li = self.light["indirect"][k, rows, cols]
+                out["light_indirect"] = as_float32(li, signed=False)
+        return out
+
+
+def _clamped(a: np.ndarray, rows: slice, cols: slice) -> np.ndarray:
+    """Window of an unpadded (nj, ni) slice in padded coordinates, edge voxels repeated into
+    the pad (as the layout's colours are)."""
+    nj, ni = a.shape
+    if rows.start >= 1 and rows.stop <= nj + 1 and cols.start >= 1 and cols.stop <= ni + 1:
+        return a[rows.start - 1 : rows.stop - 1, cols.start - 1 : cols.stop - 1]
+    r = np.clip(np.arange(rows.start - 1, rows.stop - 1), 0, nj - 1)
+    c = np.clip(np.arange(cols.start - 1, cols.stop - 1), 0, ni - 1)
+    return a[np.ix_(r, c)]
+
+
+def _light_volume(
+    prepared: Prepared, scene: Scene, *, lit: bool, indirect: bool, reuse: bool
+) -> LightVolume:
     """The light volume for this light and these settings, swept once and reused across views."""
     s = scene.ivrom
     key = (
@@ -297,12 +447,15 @@ def _light_volume(prepared: Prepared, scene: Scene, *, lit: bool, indirect: bool
         s.shadow,
         s.indirect_post,
         indirect,
+        s.storage,
     )
-    lv = prepared.light_volumes.get(key)
+    lv = prepared.light_volumes.get(key) if reuse else None
     if lv is None:
+        fac_l = factorize(prepared.geometry, scene.light_direction)
+        layout = prepared.layout(fac_l.axis, s.storage)
         t0 = time.perf_counter()
         lv = light_volume(
-            prepared.classified.sigma_t,
+            None,
             prepared.geometry,
             scene.light_direction,
             sigma_i_ratio=scene.transfer.sigma_i_ratio,
@@ -310,7 +463,58 @@ def _light_volume(prepared: Prepared, scene: Scene, *, lit: bool, indirect: bool
             shadow=s.shadow,
             indirect=indirect,
             indirect_post=s.indirect_post,
+            layout=layout,
         )
         prepared.seconds += time.perf_counter() - t0
-        prepared.light_volumes[key] = lv
+        if reuse:
+            prepared.light_volumes[key] = lv
     return lv
+
+
+def _light_layout(
+    prepared: Prepared, scene: Scene, axis: int, m: int, fast: FastPaths, lit: bool, indirect
+) -> dict:
+    """The light volume's channels laid out like the view's :class:`AxisLayout` (padded, edge
+    values repeated into the pad, block means at ``1/m`` resolution)."""
+    s = scene.ivrom
+    lv = _light_volume(prepared, scene, lit=lit, indirect=indirect, reuse=fast.reuse_light_volume)
+    key = ("layout", id(lv), axis, s.storage, m)
+    hit = prepared.light_volumes.get(key)
+    if hit is not None and hit["source"] is lv:
+        return hit
+    t0 = time.perf_counter()
+    layout = prepared.layout(axis, s.storage, m)
+    world_axes = layout.world_axes
+    perm = tuple(2 - w for w in world_axes)
+    out = {"source": lv}
+    for name, arr in (("direct", lv.direct), ("indirect", lv.indirect)):
+        if arr is None:
+            continue
+        a = np.transpose(arr, perm)
+        if m != 1:
+            a = _block_mean(a, m)
+        nk, nj, ni = a.shape
+        padded = np.empty((nk, nj + 2, ni + 2), dtype=layout.dtype)
+        padded[:, 1:-1, 1:-1] = a
+        padded[:, 0, :] = padded[:, 1, :]
+        padded[:, -1, :] = padded[:, -2, :]
+        padded[:, :, 0] = padded[:, :, 1]
+        padded[:, :, -1] = padded[:, :, -2]
+        out[name] = padded
+    prepared.seconds += time.perf_counter() - t0
+    if fast.reuse_light_volume:
+        prepared.light_volumes[key] = out
+    return out
+
+
+def _block_mean(a: np.ndarray, m: int) -> np.ndarray:
+    nk, nj, ni = a.shape
+    cj, ci = -(-nj // m), -(-ni // m)
+    out = np.zeros((nk, cj, ci), dtype=np.float32)
+    cnt = np.zeros((cj, ci), dtype=np.float32)
+    for dj in range(m):
+        for di in range(m):
+            part = a[:, dj::m, di::m]
+            out[:, : part.shape[1], : part.shape[2]] += part
+            cnt[: part.shape[1], : part.shape[2]] += 1.0
+    return out / cnt

@@ -19,13 +19,14 @@ import numpy as np
 import tomli_w
 
 from ivrom.errors import InputError
-from ivrom.frames import VolumeGeometry, make_view, view_direction
+from ivrom.frames import VolumeGeometry, camera_frame, make_view, view_direction
 
 __all__ = [
     "Camera",
     "IvromSettings",
     "Light",
     "Phase",
+    "ReferenceSettings",
     "Scene",
     "Transfer",
     "VolumeSpec",
@@ -36,6 +37,10 @@ __all__ = [
 ]
 
 _MAX_PIXELS_PER_AXIS = 16384
+#: The reference needs this many passes for its standard errors; equals
+#: ``reference.estimators.MIN_PASSES`` (a test checks), kept here so the scene format does not
+#: import the renderer.
+_MIN_REFERENCE_PASSES = 4
 
 
 @dataclass(frozen=True)
@@ -122,6 +127,16 @@ class IvromSettings:
     early_termination : float
         A ray stops once its transmittance falls below this; the light it then misses is at most
         this fraction of what an opaque emitter of the brightest colour would give.
+    storage : str
+        ``float32`` or ``float16``: the dtype of the classified channels laid out per principal
+        axis (float16 halves their memory and costs ~1e-3 relative precision; arithmetic stays
+        float32).
+    intermediate_scale : float
+        Resolution of the intermediate image in the slice plane, ``1/m`` for an integer ``m``:
+        ``0.5`` composites ``2 × 2`` block means of the voxels (a quality knob: faster, blurrier).
+    threads : int
+        Worker threads over row bands of the intermediate image; 0 = ``os.cpu_count()`` (capped
+        at 8). The image does not depend on it.
     """
 
     w_direct: float = 1.0
@@ -132,6 +147,36 @@ class IvromSettings:
     indirect_post: bool = True
     sample_spacing: float = 1.0
     early_termination: float = 1e-5
+    storage: str = "float32"
+    intermediate_scale: float = 1.0
+    threads: int = 0
+
+
+@dataclass(frozen=True)
+class ReferenceSettings:
+    """``[reference]``: the Mitsuba reference's estimator settings for this scene.
+
+    ``ivrom reference`` and ``ivrom compare`` take them as the defaults of ``--spp``, ``--passes``
+    and ``--seed`` (``ivrom reference`` also of ``--max-depth``; the comparison needs the
+    unbounded estimator and refuses a cap); sweeps vary them as ``reference.spp`` and so on. They
+    do not enter the reference scene's hash (the cache hashes the estimator settings on their own).
+
+    Attributes
+    ----------
+    spp : int
+        Samples per pixel in total, over all passes (at least ``passes``).
+    passes : int
+        Independent passes with distinct seeds, at least 4 (the standard errors need them).
+    seed : int
+        Base seed, non-negative.
+    max_depth : int
+        Path depth of the multiple-scattering estimator: −1 unbounded, or a cap ≥ 2.
+    """
+
+    spp: int = 1024
+    passes: int = 8
+    seed: int = 0
+    max_depth: int = -1
 
 
 @dataclass(frozen=True)
@@ -144,6 +189,7 @@ class Scene:
     camera: Camera = Camera()
     phase: Phase = Phase()
     ivrom: IvromSettings = IvromSettings()
+    reference: ReferenceSettings = ReferenceSettings()
     name: str = "scene"
     base_dir: str = "."
 
@@ -194,6 +240,11 @@ class Scene:
             return d / np.linalg.norm(d)
         return view_direction(self.camera.alpha_deg, self.camera.beta_deg)
 
+    @property
+    def view_up(self) -> np.ndarray:
+        """The camera's up vector for the angle form (:func:`~ivrom.frames.camera_frame`)."""
+        return camera_frame(self.camera.alpha_deg, self.camera.beta_deg)[1]
+
     def geometry(self, shape_zyx: tuple[int, int, int] | None = None) -> VolumeGeometry:
         """Box geometry for a volume of ``shape_zyx`` (default: the generator's shape)."""
         shape = tuple(shape_zyx) if shape_zyx is not None else self.volume.shape
@@ -202,7 +253,8 @@ class Scene:
     def view(self, geometry: VolumeGeometry):
         """The camera's :class:`~ivrom.frames.View`; extent 0 means the bounding-sphere diameter."""
         extent = self.camera.extent if self.camera.extent > 0 else 2.0 * geometry.radius
-        return make_view(self.view_direction, self.camera.width, self.camera.height, extent)
+        up = None if self.camera.direction is not None else self.view_up
+        return make_view(self.view_direction, self.camera.width, self.camera.height, extent, up)
 
     def with_overrides(self, overrides: Iterable[str]) -> Scene:
         """A copy with ``KEY=VALUE`` overrides applied (dotted TOML keys)."""
@@ -223,12 +275,14 @@ _TABLES: dict[str, type] = {
     "camera": Camera,
     "phase": Phase,
     "ivrom": IvromSettings,
+    "reference": ReferenceSettings,
 }
 
 _CHOICES = {
     ("phase", "type"): ("isotropic", "hg"),
     ("ivrom", "light_mode"): ("auto", "interleaved", "volume"),
     ("ivrom", "shadow"): ("exact", "paper"),
+    ("ivrom", "storage"): ("float32", "float16"),
 }
 
 
@@ -367,6 +421,28 @@ def _validate(s: Scene) -> None:
         raise InputError("scene: ivrom.sample_spacing must be in (0, 4] voxels")
     if not 0.0 <= iv.early_termination < 1.0:
         raise InputError("scene: ivrom.early_termination must be in [0, 1)")
+    m = 1.0 / iv.intermediate_scale if iv.intermediate_scale > 0 else math.inf
+    if not (1.0 <= m <= 16.0 and abs(m - round(m)) < 1e-6):
+        raise InputError(
+            "scene: ivrom.intermediate_scale must be 1/m for an integer m in 1..16 "
+            f"(1, 0.5, 0.25, …), got {iv.intermediate_scale!r}"
+        )
+    if not 0 <= iv.threads <= 256:
+        raise InputError("scene: ivrom.threads must be in 0..256 (0 = one per CPU)")
+    _validate_reference(s.reference)
+
+
+def _validate_reference(r: ReferenceSettings) -> None:
+    # The same rules as reference.estimators.validate_settings, so that a scene that loads is a
+    # scene whose reference can be rendered.
+    if r.passes < _MIN_REFERENCE_PASSES:
+        raise InputError(f"scene: reference.passes must be at least {_MIN_REFERENCE_PASSES}")
+    if r.spp < r.passes:
+        raise InputError(f"scene: reference.spp must be at least reference.passes ({r.passes})")
+    if r.seed < 0:
+        raise InputError("scene: reference.seed must be non-negative")
+    if r.max_depth != -1 and r.max_depth < 2:
+        raise InputError("scene: reference.max_depth must be -1 (unbounded) or at least 2")
 
 
 def scene_from_dict(raw: dict[str, Any], *, name: str = "scene", base_dir: str = ".") -> Scene:

@@ -23,6 +23,7 @@ from ivrom.frames import View, VolumeGeometry
 __all__ = [
     "Factorization",
     "ImagePlane",
+    "bilinear",
     "factorize",
     "read_bilinear",
     "resample_slice",
@@ -183,6 +184,29 @@ def slice_bounds(occupied: np.ndarray) -> np.ndarray:
     return out
 
 
+def bilinear(window: np.ndarray, fy: float, fx: float) -> np.ndarray:
+    """One set of four bilinear weights over a window: ``out[b, a]`` mixes ``window[b, a]``,
+    ``[b + 1, a]``, ``[b, a + 1]`` and ``[b + 1, a + 1]`` with fractions ``(fy, fx)``.
+
+    A zero fraction skips its pass, which is exact (``x·1 + y·0 = x``): the window then needs
+    no extra row (or column). Shapes: ``(..., h + [fy > 0], w + [fx > 0])`` → ``(..., h, w)``;
+    the result may be a view of ``window`` when both fractions are zero.
+    """
+    out = window
+    if fy != 0.0:
+        fy32 = np.float32(fy)
+        top = out[..., :-1, :]
+        out = top * (np.float32(1.0) - fy32)
+        out += window[..., 1:, :] * fy32
+    if fx != 0.0:
+        fx32 = np.float32(fx)
+        left = out[..., :, :-1]
+        res = left * (np.float32(1.0) - fx32)
+        res += out[..., :, 1:] * fx32
+        out = res
+    return out
+
+
 def resample_slice(
     padded: np.ndarray, c: tuple[float, float], box: tuple[int, int, int, int]
 ) -> tuple[np.ndarray, tuple[int, int]]:
@@ -206,16 +230,13 @@ def resample_slice(
     origin : tuple of int
         Pixel ``(b0, a0)`` of ``values[:, 0, 0]``.
     """
-    r0, r1, c0, c1 = box
+    r0, r1, c0, c1 = (int(x) for x in box)
     y0 = int(np.floor(c[0]))
     x0 = int(np.floor(c[1]))
-    fy = np.float32(c[0] - y0)
-    fx = np.float32(c[1] - x0)
-    top = padded[:, r0 : r1 + 2, c0 : c1 + 3]
-    bottom = padded[:, r0 + 1 : r1 + 3, c0 : c1 + 3]
-    rows = top * (1 - fy) + bottom * fy
-    values = rows[:, :, :-1] * (1 - fx) + rows[:, :, 1:] * fx
-    return values, (r0 - 1 - y0, c0 - 1 - x0)
+    fy = float(c[0] - y0)
+    fx = float(c[1] - x0)
+    window = padded[:, r0 : r1 + 2 + (fy != 0.0), c0 : c1 + 2 + (fx != 0.0)]
+    return bilinear(window, fy, fx), (r0 - 1 - y0, c0 - 1 - x0)
 
 
 def read_bilinear(
@@ -225,16 +246,13 @@ def read_bilinear(
     ``b ∈ [b0, b0 + h)``, ``a ∈ [a0, a0 + w)``; the window must lie inside ``image``."""
     y0 = int(np.floor(c[0]))
     x0 = int(np.floor(c[1]))
-    fy = np.float32(c[0] - y0)
-    fx = np.float32(c[1] - x0)
+    fy = float(c[0] - y0)
+    fx = float(c[1] - x0)
     b, a = origin[0] + y0, origin[1] + x0
     h, w = size
     if b < 0 or a < 0 or b + h + 1 > image.shape[-2] or a + w + 1 > image.shape[-1]:
         raise AssertionError("bilinear read outside its buffer")  # a sizing bug, not bad input
-    top = image[..., b : b + h, a : a + w + 1]
-    bottom = image[..., b + 1 : b + h + 1, a : a + w + 1]
-    rows = top * (1 - fy) + bottom * fy
-    return rows[..., :-1] * (1 - fx) + rows[..., 1:] * fx
+    return bilinear(image[..., b : b + h + (fy != 0.0), a : a + w + (fx != 0.0)], fy, fx)
 
 
 def warp(
@@ -243,6 +261,7 @@ def warp(
     fac: Factorization,
     geometry: VolumeGeometry,
     view: View,
+    scale: int = 1,
 ) -> np.ndarray:
     """Warp the intermediate image onto the camera's pixel grid (bilinear, black outside).
 
@@ -252,6 +271,11 @@ def warp(
     Parameters
     ----------
     intermediate : ndarray, shape (C, Hi, Wi)
+    plane : ImagePlane
+        Its plane, in units of ``scale`` voxels when the in-plane resolution is reduced.
+    scale : int
+        In-plane voxels per intermediate voxel: coarse voxel ``u_c`` has its centre at fine
+        voxel ``m u_c + (m − 1)/2`` (``m × m`` block means).
 
     Returns
     -------
@@ -261,6 +285,9 @@ def warp(
     s_j, s_i = fac.shear
     u = p[..., 0] - p[..., 2] * s_i
     v = p[..., 1] - p[..., 2] * s_j
+    if scale != 1:
+        u = (u + 0.5) / scale - 0.5
+        v = (v + 0.5) / scale - 0.5
     coords = np.stack([v + plane.offset[0], u + plane.offset[1]])
     out = np.empty((view.height, view.width, intermediate.shape[0]), dtype=np.float32)
     for ch in range(intermediate.shape[0]):

@@ -54,6 +54,10 @@ def _coverage(q: np.ndarray, grad_sq: np.ndarray) -> np.ndarray:
 def shepp_logan_3d(shape_zyx: tuple[int, int, int]) -> np.ndarray:
     """3-D Shepp–Logan head phantom in 12-bit-style values, edges anti-aliased over one voxel.
 
+    Each ellipsoid is evaluated only inside its bounding box grown by a margin beyond which its
+    anti-aliased coverage is exactly zero, in chunks of z-slices so that temporaries stay small;
+    the values are those of the whole-grid evaluation, bit for bit (``tests/test_fastpaths.py``).
+
     Returns
     -------
     ndarray, shape ``shape_zyx``, float32
@@ -65,17 +69,61 @@ def shepp_logan_3d(shape_zyx: tuple[int, int, int]) -> np.ndarray:
     for a_int, a, b, c, x0, y0, z0, phi in _SHEPP_LOGAN:
         p = np.deg2rad(phi)
         cos_p, sin_p = np.float32(np.cos(p)), np.float32(np.sin(p))
-        xr = (x - x0) * cos_p + (y - y0) * sin_p
-        yr = -(x - x0) * sin_p + (y - y0) * cos_p
-        zr = z - np.float32(z0)
-        q = (xr / a) ** 2 + (yr / b) ** 2 + (zr / c) ** 2
-        # ∇q in voxel units: unit coordinates span 2 / n per voxel along each axis.
-        gx_r, gy_r = 2 * xr / a**2, 2 * yr / b**2
-        gx = (gx_r * cos_p - gy_r * sin_p) * (2.0 / nx)
-        gy = (gx_r * sin_p + gy_r * cos_p) * (2.0 / ny)
-        gz = 2 * zr / c**2 * (2.0 / nz)
-        v += np.float32(a_int) * _coverage(q, gx**2 + gy**2 + gz**2).astype(np.float32)
+        (zs, ys, xs) = _ellipsoid_box((a, b, c), (x0, y0, z0), p, shape_zyx)
+        if zs.start >= zs.stop or ys.start >= ys.stop or xs.start >= xs.stop:
+            continue
+        xb, yb = x[:, :, xs], y[:, ys, :]
+        for z_lo in range(zs.start, zs.stop, _CHUNK_Z):
+            zc = slice(z_lo, min(z_lo + _CHUNK_Z, zs.stop))
+            xr = (xb - x0) * cos_p + (yb - y0) * sin_p
+            yr = -(xb - x0) * sin_p + (yb - y0) * cos_p
+            zr = z[zc] - np.float32(z0)
+            q = (xr / a) ** 2 + (yr / b) ** 2 + (zr / c) ** 2
+            # ∇q in voxel units: unit coordinates span 2 / n per voxel along each axis.
+            gx_r, gy_r = 2 * xr / a**2, 2 * yr / b**2
+            gx = (gx_r * cos_p - gy_r * sin_p) * (2.0 / nx)
+            gy = (gx_r * sin_p + gy_r * cos_p) * (2.0 / ny)
+            gz = 2 * zr / c**2 * (2.0 / nz)
+            cover = _coverage(q, gx**2 + gy**2 + gz**2).astype(np.float32)
+            v[zc, ys, xs] += np.float32(a_int) * cover
     return np.clip(v, 0.0, 1.0) * np.float32(_TWELVE_BIT)
+
+
+# z-slices per chunk of an ellipsoid's box: bounds the temporaries at 512² slices to ~100 MB.
+_CHUNK_Z = 16
+
+
+def _ellipsoid_box(
+    semi: tuple[float, float, float],
+    centre: tuple[float, float, float],
+    phi: float,
+    shape_zyx: tuple[int, int, int],
+) -> tuple[slice, slice, slice]:
+    """Voxel index ranges ``(z, y, x)`` outside which an ellipsoid's coverage is exactly zero.
+
+    Coverage vanishes where the linearized signed distance ``(1 − q)/|∇q|`` (voxels) is below
+    −½. With ``s = √q`` the ellipsoid-normalized radius and ``L`` the smallest semi-axis in
+    voxels, ``|∇q| ≤ 2s/L``, so coverage is zero once ``s² − 1 ≥ s/L``, i.e. beyond
+    ``s ≈ 1 + 1/(2L)``; a point more than ``m`` voxels outside the axis-aligned box along an
+    axis of support ``H`` voxels has ``s ≥ 1 + m/H``. The margin ``m = H/L + 2`` is twice what
+    that needs.
+    """
+    a, b, c = semi
+    nz, ny, nx = shape_zyx
+    # Support (half-width) of the rotated ellipse along x and y, and of the ellipsoid along z.
+    hx = np.hypot(a * np.cos(phi), b * np.sin(phi))
+    hy = np.hypot(a * np.sin(phi), b * np.cos(phi))
+    half = {"x": (hx, nx, centre[0]), "y": (hy, ny, centre[1]), "z": (c, nz, centre[2])}
+    l_min = min(a * nx / 2, b * ny / 2, c * nz / 2, a * ny / 2, b * nx / 2)
+    out = {}
+    for axis, (h, n, c0) in half.items():
+        h_vox = h * n / 2
+        m = h_vox / max(l_min, 1e-6) + 2.0
+        # Unit coordinate u ↔ voxel index (u + 1) n / 2 − ½.
+        lo = (c0 - h + 1.0) * n / 2 - 0.5 - m
+        hi = (c0 + h + 1.0) * n / 2 - 0.5 + m
+        out[axis] = slice(int(np.clip(np.floor(lo), 0, n)), int(np.clip(np.ceil(hi) + 1, 0, n)))
+    return out["z"], out["y"], out["x"]
 
 
 def slab(shape_zyx: tuple[int, int, int]) -> np.ndarray:
@@ -84,20 +132,26 @@ def slab(shape_zyx: tuple[int, int, int]) -> np.ndarray:
 
 
 def hollow(shape_zyx: tuple[int, int, int]) -> np.ndarray:
-    """An asymmetric ellipsoidal shell (value 1) around an off-centre inner ball (value 0.5).
+    """An asymmetric ellipsoidal shell (value 0.5) around an off-centre dense ball (value 1),
+    edges anti-aliased over one voxel.
 
     Nothing touches the grid's border, and no mirror or axis swap maps it onto itself, so a
     registration error between two renderers shows as a shift or a flip.
     """
     z, y, x = _unit_grid(shape_zyx)
-    r_outer = ((x + 0.08) / 0.80) ** 2 + ((y - 0.05) / 0.70) ** 2 + (z / 0.62) ** 2
-    r_inner = ((x + 0.08) / 0.62) ** 2 + ((y - 0.05) / 0.52) ** 2 + (z / 0.44) ** 2
-    shell = (r_outer <= 1.0) & (r_inner > 1.0)
-    ball = ((x - 0.22) ** 2 + (y + 0.15) ** 2 + (z - 0.1) ** 2) <= 0.22**2
-    v = np.zeros(shape_zyx, dtype=np.float32)
-    v[shell] = 1.0
-    v[ball] = 0.5
-    return v
+    nz, ny, nx = shape_zyx
+
+    def inside(cx, cy, cz, ax, ay, az):
+        dx, dy, dz = (x - cx) / ax, (y - cy) / ay, (z - cz) / az
+        q = dx**2 + dy**2 + dz**2
+        g2 = (2 * dx / ax * 2 / nx) ** 2 + (2 * dy / ay * 2 / ny) ** 2 + (2 * dz / az * 2 / nz) ** 2
+        return _coverage(q, g2)
+
+    outer = inside(-0.08, 0.05, 0.0, 0.80, 0.70, 0.62)
+    inner = inside(-0.08, 0.05, 0.0, 0.58, 0.48, 0.40)
+    ball = inside(0.22, -0.15, 0.1, 0.22, 0.22, 0.22)
+    shell = np.clip(outer - inner, 0.0, 1.0)
+    return (0.5 * shell * (1.0 - ball) + 1.0 * ball).astype(np.float32)
 
 
 GENERATORS: dict[str, Callable[[tuple[int, int, int]], np.ndarray]] = {

@@ -53,8 +53,9 @@ __all__ = [
 
 ESTIMATORS: tuple[str, ...] = ("single", "multiple", "multiple_only")
 SINGLE_DEPTH = 2
-#: Bumped whenever the estimators change meaning; part of the cache key.
-FORMAT_VERSION = 1
+#: Bumped whenever the estimators or the mapping of a scene onto Mitsuba (ivrom.frames) change
+#: meaning; part of the cache key. 2: the paper's view angles became the camera's own rotations.
+FORMAT_VERSION = 2
 #: Samples (pixels × spp) per ``mi.render`` call; more passes are used beyond it.
 MAX_SAMPLES_PER_CALL = 1 << 24
 MIN_PASSES = 4

@@ -177,10 +177,10 @@ def test_light_from_behind_shadows_the_far_side_of_the_occluder(tmp_path):
     assert np.dot(scene.light_direction, scene.view_direction) < 0
     without_ball = load_scene(
         "hollow",
-        [light, "ivrom.w_direct=0", "ivrom.w_indirect=0", "transfer.sigma_t=[0.0, 0.0, 0.25]"],
+        [light, "ivrom.w_direct=0", "ivrom.w_indirect=0", "transfer.sigma_t=[0.0, 0.25, 0.0]"],
     )
     lit, unlit = render(without_ball, "direct").image, render(scene, "direct").image
-    ball_only = load_scene("hollow", ["transfer.sigma_t=[0.0, 0.6, 0.0]"])
+    ball_only = load_scene("hollow", ["transfer.sigma_t=[0.0, 0.0, 0.6]"])
     ball = render(ball_only, "absorption").image.sum(axis=2) > 0
     shadow = (lit - unlit).sum(axis=2)
     shadow[ball] = 0.0  # the ball's own emission is not shadow

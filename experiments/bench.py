@@ -1,0 +1,948 @@
+"""``ivrom bench``: what IVROM's speed buys, measured side by side on this machine.
+
+Sections of ``bench.json`` (DESIGN.md §7 for the anchors):
+
+- ``paper_workload``: the seed's Table 1 case, a 512×512×377 12-bit phantom at 512², 12 views
+  (α = −90°, β = 0°, 30°, …, 330°): preprocessing, per-frame seconds for ``blinn-phong``,
+  ``direct`` and ``ivrom``, their ratio and the peak RSS, in a child process of its own so that
+  the RSS is this workload's alone;
+- ``time_vs_error``: IVROM at several quality settings and Mitsuba at 1 … N spp, each point
+  ``(seconds, relMSE against a converged reference)`` per decomposed row
+  (:data:`experiments.compare.ROWS`), and ``equal_error_ratio``: Mitsuba's seconds to reach
+  IVROM's error over IVROM's seconds, per row;
+- ``skipping``: each exact shortcut on and off, alternated, with repeats;
+- ``scaling``: frame time against voxel and pixel counts, with fitted exponents;
+- ``reference_speed``: Mitsuba's paths per second on the phantom, llvm against scalar.
+
+Every ratio is measured in one run with its two sides alternated, repeated (min and median kept):
+the machine is shared and noisy. Mitsuba timings exclude JIT compilation (a warm-up render at the
+same settings first) and force evaluation before the clock stops (DESIGN.md §4).
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ivrom import load_scene, prepare, render
+from ivrom.render import FastPaths
+from ivrom.scene import Scene
+
+__all__ = ["PRESETS", "BenchConfig", "run_bench", "validate_bench_json"]
+
+#: The seed's Table 1 (Pentium 4, C++, 512×512×377 12-bit CT), seconds.
+SEED_TABLE_1 = {
+    "ivrom_frame_s": 2.859,
+    "ivrom_preprocess_s": 17.267,
+    "blinn_phong_frame_s": 1.347,
+    "blinn_phong_preprocess_s": 16.974,
+    "ratio_ivrom_over_blinn_phong": 2.12,
+}
+PAPER_MODELS = ("blinn-phong", "direct", "ivrom")
+
+
+@dataclass(frozen=True)
+class BenchConfig:
+    """Sizes and repeats of one bench run (see :data:`PRESETS`).
+
+    Shapes are ``[z, y, x]`` voxels, images square with side ``*_px``.
+    """
+
+    name: str
+    paper_shape: tuple[int, int, int]
+    paper_px: int
+    paper_views: int
+    paper_storage: str
+    paper_float32: bool
+    tve_shape: tuple[int, int, int]
+    tve_px: int
+    tve_reference_spp: int
+    tve_spp: tuple[int, ...]
+    tve_settings: tuple[tuple[float, float, str], ...]
+    skip_shape: tuple[int, int, int]
+    skip_px: int
+    skip_views: int
+    reference_skip_spp: int
+    scaling_voxels: tuple[int, ...]
+    scaling_voxels_px: int
+    scaling_pixels: tuple[int, ...]
+    scaling_pixels_n: int
+    speed_shape: tuple[int, int, int]
+    speed_px: int
+    speed_spp: dict
+    repeats: int
+
+
+_SETTINGS_FULL = (
+    (1.0, 1.0, "float32"),
+    (0.5, 1.0, "float32"),
+    (2.0, 1.0, "float32"),
+    (4.0, 1.0, "float32"),
+    (1.0, 0.5, "float32"),
+    (1.0, 0.25, "float32"),
+    (1.0, 1.0, "float16"),
+    (2.0, 0.5, "float32"),
+    (4.0, 0.5, "float32"),
+    (4.0, 0.25, "float32"),
+    (2.0, 0.5, "float16"),
+)
+
+PRESETS: dict[str, BenchConfig] = {
+    "full": BenchConfig(
+        name="full",
+        paper_shape=(377, 512, 512),
+        paper_px=512,
+        paper_views=12,
+        paper_storage="float16",
+        paper_float32=True,
+        tve_shape=(94, 128, 128),
+        tve_px=128,
+        tve_reference_spp=8192,
+        tve_spp=(1, 2, 4, 8, 16, 32, 64, 128, 256, 512),
+        tve_settings=_SETTINGS_FULL,
+        skip_shape=(188, 256, 256),
+        skip_px=256,
+        skip_views=12,
+        reference_skip_spp=64,
+        scaling_voxels=(64, 128, 256, 512),
+        scaling_voxels_px=256,
+        scaling_pixels=(64, 128, 256, 512),
+        scaling_pixels_n=128,
+        speed_shape=(64, 64, 64),
+        speed_px=128,
+        speed_spp={"llvm_ad_rgb": 64, "scalar_rgb": 4},
+        repeats=3,
+    ),
+    "quick": BenchConfig(
+        name="quick",
+        paper_shape=(94, 128, 128),
+        paper_px=128,
+        paper_views=12,
+        paper_storage="float16",
+        paper_float32=False,
+        tve_shape=(48, 64, 64),
+        tve_px=64,
+        tve_reference_spp=2048,
+        tve_spp=(1, 4, 16, 64, 256),
+        tve_settings=_SETTINGS_FULL[:7],
+        skip_shape=(64, 96, 96),
+        skip_px=96,
+        skip_views=12,
+        reference_skip_spp=16,
+        scaling_voxels=(32, 48, 64, 96),
+        scaling_voxels_px=96,
+        scaling_pixels=(32, 64, 128),
+        scaling_pixels_n=48,
+        speed_shape=(32, 32, 32),
+        speed_px=32,
+        speed_spp={"llvm_ad_rgb": 16, "scalar_rgb": 2},
+        repeats=2,
+    ),
+    "tiny": BenchConfig(
+        name="tiny",
+        paper_shape=(12, 16, 16),
+        paper_px=16,
+        paper_views=2,
+        paper_storage="float16",
+        paper_float32=False,
+        tve_shape=(12, 16, 16),
+        tve_px=16,
+        tve_reference_spp=64,
+        tve_spp=(1, 4),
+        tve_settings=((1.0, 1.0, "float32"), (2.0, 0.5, "float16")),
+        skip_shape=(12, 16, 16),
+        skip_px=16,
+        skip_views=2,
+        reference_skip_spp=4,
+        scaling_voxels=(8, 16),
+        scaling_voxels_px=16,
+        scaling_pixels=(8, 16),
+        scaling_pixels_n=12,
+        speed_shape=(8, 8, 8),
+        speed_px=8,
+        speed_spp={"llvm_ad_rgb": 4},
+        repeats=1,
+    ),
+}
+
+
+# -- provenance ------------------------------------------------------------------------------
+def machine_info() -> dict[str, Any]:
+    """CPU model, core count, memory and platform."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    mem_gb = None
+    try:
+        mem_gb = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+    except (ValueError, OSError, AttributeError):
+        pass
+    try:
+        load = list(os.getloadavg())
+    except OSError:
+        load = None
+    return {
+        "cpu_model": cpu,
+        "cores": os.cpu_count(),
+        "memory_gb": None if mem_gb is None else round(mem_gb, 1),
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "load_average_at_start": load,
+    }
+
+
+def versions() -> dict[str, Any]:
+    """Package versions and the git commit of this tree (``dirty`` if it has changes)."""
+    import scipy
+
+    from ivrom import __version__
+
+    out: dict[str, Any] = {
+        "ivrom": __version__,
+        "numpy": np.__version__,
+        "scipy": scipy.__version__,
+    }
+    try:
+        import drjit
+        import mitsuba
+
+        out["mitsuba"], out["drjit"] = mitsuba.__version__, drjit.__version__
+    except ImportError:  # pragma: no cover - both are dependencies
+        pass
+    root = Path(__file__).resolve().parent.parent
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=root,
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
+        out["commit"] = commit + ("-dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        out["commit"] = None
+    return out
+
+
+# -- helpers ---------------------------------------------------------------------------------
+def _phantom(shape, px: int, *extra: str) -> Scene:
+    return load_scene(
+        "phantom",
+        [
+            f"volume.shape=[{shape[0]}, {shape[1]}, {shape[2]}]",
+            f"camera.width={px}",
+            f"camera.height={px}",
+            *extra,
+        ],
+    )
+
+
+def _stats(xs: list[float]) -> dict[str, float]:
+    return {"min": min(xs), "median": statistics.median(xs), "max": max(xs)}
+
+
+def _side_by_side(on, off, repeats: int) -> dict[str, Any]:
+    """Time ``on()`` and ``off()`` alternately ``repeats`` times (each returns its seconds and
+    an image); min and median of each, their ratio and the images' largest difference."""
+    t_on, t_off = [], []
+    img_on = img_off = None
+    for _ in range(repeats):
+        s, img_on = on()
+        t_on.append(s)
+        s, img_off = off()
+        t_off.append(s)
+    out = {
+        "on_s": min(t_on),
+        "off_s": min(t_off),
+        "on_median_s": statistics.median(t_on),
+        "off_median_s": statistics.median(t_off),
+        "speedup": min(t_off) / min(t_on) if min(t_on) > 0 else None,
+        "repeats": repeats,
+    }
+    if img_on is not None and img_off is not None:
+        scale = float(np.abs(img_off).max()) or 1.0
+        out["max_abs_diff_over_max"] = float(np.abs(img_on - img_off).max() / scale)
+    return out
+
+
+def _loglog_fit(x: list[float], y: list[float]) -> float | None:
+    """Slope of ``log y`` against ``log x`` (least squares)."""
+    if len(x) < 2:
+        return None
+    return float(np.polyfit(np.log(x), np.log(y), 1)[0])
+
+
+# -- a: the paper workload -------------------------------------------------------------------
+def paper_views(n: int) -> list[float]:
+    """β of the seed's views: 0°, 30°, … (n of them, 360° / 12 apart)."""
+    return [30.0 * i for i in range(n)]
+
+
+def _paper_child(params: dict[str, Any]) -> dict[str, Any]:
+    """The paper workload in this process (run as a child: its peak RSS is the workload's)."""
+    from ivrom.shearwarp import factorize
+    from ivrom.volume import load_volume
+
+    shape, px, storage = params["shape"], params["px"], params["storage"]
+    base = _phantom(shape, px, f"ivrom.storage='{storage}'", "camera.alpha_deg=-90")
+    t0 = time.perf_counter()
+    load_volume(base)
+    volume_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    prepared = prepare(base)
+    geometry = prepared.geometry
+    axes = set()
+    for beta in paper_views(params["views"]):
+        scene = base.with_overrides([f"camera.beta_deg={beta}"])
+        axes.add(factorize(geometry, scene.view_direction).axis)
+    for axis in sorted(axes):
+        prepared.layout(axis, storage, gradients=True, threads=base.ivrom.threads)
+    preprocess_s = time.perf_counter() - t0
+    frames: dict[str, list[float]] = {m: [] for m in PAPER_MODELS}
+    directions = []
+    means = {}
+    for beta in paper_views(params["views"]):
+        scene = base.with_overrides([f"camera.beta_deg={beta}"])
+        directions.append([round(float(c), 12) for c in scene.view_direction])
+        for model in PAPER_MODELS:
+            r = render(scene, model, prepared=prepared)
+            frames[model].append(r.render_s)
+            means[model] = float(r.image.mean())
+    rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    frame_s = {m: _stats(ts) for m, ts in frames.items()}
+    distinct = len({tuple(d) for d in directions})
+    return {
+        "shape_zyx": list(shape),
+        "image": [px, px],
+        "views": params["views"],
+        "storage": storage,
+        "volume_s": volume_s,
+        "preprocess_s": preprocess_s,
+        "preprocess_note": (
+            "classification into the principal axis' layout and gradients (prepare); the "
+            "phantom's generation is volume_s"
+        ),
+        "frame_s": frame_s,
+        "frame_s_all": frames,
+        "ratio_ivrom_over_blinn_phong": frame_s["ivrom"]["median"]
+        / frame_s["blinn-phong"]["median"],
+        "peak_rss_mb": rss_mb,
+        "view_directions": directions,
+        "distinct_view_directions": distinct,
+        "mean_radiance": means,
+        "threads": int(os.cpu_count() or 1),
+    }
+
+
+def _run_child(kind: str, params: dict[str, Any], timeout: float = 3600) -> dict[str, Any]:
+    """Run ``python -m experiments.bench --child KIND PARAMS`` and parse its JSON line."""
+    cmd = [sys.executable, "-m", "experiments.bench", "--child", kind, json.dumps(params)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    if proc.returncode != 0:
+        raise RuntimeError(f"bench child {kind} failed: {proc.stderr.strip()[-2000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def paper_workload(cfg: BenchConfig) -> dict[str, Any]:
+    """Section a (in a child process)."""
+    params = {
+        "shape": list(cfg.paper_shape),
+        "px": cfg.paper_px,
+        "views": cfg.paper_views,
+        "storage": cfg.paper_storage,
+    }
+    out = _run_child("paper", params)
+    out["seed_table_1"] = SEED_TABLE_1
+    out["targets"] = {
+        "ivrom_frame_s": 0.5,
+        "preprocess_s": 5.0,
+        "ratio_ivrom_over_blinn_phong": 1.5,
+        "peak_rss_mb": 2048.0,
+    }
+    if out["distinct_view_directions"] == 1 and cfg.paper_views > 1:
+        out["views_note"] = (
+            "with the default view (0, 0, -1) rotated by alpha = -90 deg about X and then by beta "
+            "about Y (DESIGN.md §1), every view travels along -y: the 12 frames are one image"
+        )
+    return out
+
+
+# -- b: time against error -------------------------------------------------------------------
+class _Mitsuba:
+    """Timed Mitsuba renders of one scene: single and multiple scattering, any spp."""
+
+    def __init__(self, scene: Scene, variant: str | None = None):
+        from reference import activate, choose_variant, reference_scene, translate
+        from reference.translate import integrator_dict
+
+        self.variant = choose_variant(variant)
+        self.mi = activate(self.variant)
+        tr = translate(reference_scene(scene))
+        self.scene = self.mi.load_dict(tr.scene_dict)
+        self.integrators = {
+            "single": self.mi.load_dict(integrator_dict("volpath", 2)),
+            "multiple": self.scene.integrator(),
+        }
+        self._warm: set[tuple[str, int]] = set()
+
+    def _once(self, which: str, spp: int, seed: int) -> tuple[np.ndarray, float]:
+        t0 = time.perf_counter()
+        img = np.array(
+            self.mi.render(self.scene, integrator=self.integrators[which], spp=spp, seed=seed),
+            dtype=np.float64,
+        )
+        return img, time.perf_counter() - t0
+
+    def render(self, estimator: str, spp: int, seed: int) -> tuple[np.ndarray, float]:
+        """The estimator's image at ``spp`` and its wall seconds (JIT warm-up excluded)."""
+        needed = ("single", "multiple") if estimator == "multiple_only" else (estimator,)
+        for which in needed:
+            if (which, spp) not in self._warm:
+                self._once(which, spp, seed + 7919)
+                self._warm.add((which, spp))
+        images, seconds = {}, 0.0
+        for which in needed:
+            images[which], s = self._once(which, spp, seed)
+            seconds += s
+        if estimator == "multiple_only":
+            return (images["multiple"] - images["single"]).astype(np.float32), seconds
+        return images[estimator].astype(np.float32), seconds
+
+
+def _pareto(points: list[tuple[float, float]]) -> list[int]:
+    """Indices of the points no other point beats in both time and error."""
+    order = sorted(range(len(points)), key=lambda i: (points[i][0], points[i][1]))
+    front, best = [], math.inf
+    for i in order:
+        if points[i][1] < best:
+            front.append(i)
+            best = points[i][1]
+    return front
+
+
+def equal_error_time(curve: list[tuple[float, float]], error: float) -> tuple[float, str]:
+    """Seconds at which a (seconds, error) curve reaches ``error``: log-log interpolation between
+    the bracketing points, or extrapolation with error ∝ 1/time (Monte Carlo's rate) beyond
+    them; the second value says which."""
+    pts = sorted(curve)
+    if not pts:
+        return math.nan, "none"
+    for (t0, e0), (t1, e1) in itertools.pairwise(pts):
+        if (e0 - error) * (e1 - error) <= 0 and e0 != e1:
+            f = (math.log(error) - math.log(e0)) / (math.log(e1) - math.log(e0))
+            return math.exp(math.log(t0) + f * (math.log(t1) - math.log(t0))), "interpolated"
+    if error >= pts[0][1]:
+        t, e = pts[0]
+        return t * e / error, "extrapolated below the fewest spp (error ∝ 1/time)"
+    t, e = pts[-1]
+    return t * e / error, "extrapolated beyond the most spp (error ∝ 1/time)"
+
+
+def time_vs_error(cfg: BenchConfig, cache_dir: Path | None) -> dict[str, Any]:
+    """Section b."""
+    from experiments.compare import ROWS, medium_mask
+    from experiments.metrics import compute_floors, relmse
+    from reference import reference_cached
+
+    scene = _phantom(cfg.tve_shape, cfg.tve_px)
+    ref, key = reference_cached(
+        scene, cache_dir=cache_dir, spp=cfg.tve_reference_spp, passes=8, seed=20260101
+    )
+    prepared = prepare(scene)
+    absorption = render(scene, "absorption", prepared=prepared).image
+    mask = medium_mask(absorption, ref.mean["multiple"])
+    points: list[dict[str, Any]] = []
+    for spacing, scale, storage in cfg.tve_settings:
+        for row in ROWS:
+            over = [
+                *row.overrides,
+                f"ivrom.sample_spacing={spacing}",
+                f"ivrom.intermediate_scale={scale}",
+                f"ivrom.storage='{storage}'",
+            ]
+            s = scene.with_overrides(over)
+            render(s, row.ivrom_model, prepared=prepared)  # layouts built outside the clock
+            times, img = [], None
+            for _ in range(cfg.repeats):
+                r = render(s, row.ivrom_model, prepared=prepared)
+                times.append(r.render_s)
+                img = r.image
+            target = ref.mean[row.reference_estimator]
+            points.append(
+                {
+                    "row": row.name,
+                    "renderer": "ivrom",
+                    "sample_spacing": spacing,
+                    "intermediate_scale": scale,
+                    "storage": storage,
+                    "seconds": min(times),
+                    "seconds_median": statistics.median(times),
+                    "relmse": relmse(target, img, mask=mask),
+                }
+            )
+    mitsuba = _Mitsuba(scene)
+    for spp in cfg.tve_spp:
+        for row in ROWS:
+            times, errs = [], []
+            for rep in range(cfg.repeats):
+                img, secs = mitsuba.render(row.reference_estimator, spp, seed=1000 + 17 * rep)
+                times.append(secs)
+                errs.append(relmse(ref.mean[row.reference_estimator], img, mask=mask))
+            points.append(
+                {
+                    "row": row.name,
+                    "renderer": "mitsuba",
+                    "estimator": row.reference_estimator,
+                    "spp": spp,
+                    "seconds": min(times),
+                    "seconds_median": statistics.median(times),
+                    "relmse": float(np.mean(errs)),
+                }
+            )
+    floors = {}
+    ratios: dict[str, Any] = {}
+    details: dict[str, Any] = {}
+    for row in ROWS:
+        est = row.reference_estimator
+        floors[row.name] = compute_floors(
+            ref.mean[est], reference_stderr=ref.stderr[est], mask=mask
+        ).get("relmse_floor")
+        iv = [p for p in points if p["row"] == row.name and p["renderer"] == "ivrom"]
+        default = next(
+            p
+            for p in iv
+            if (p["sample_spacing"], p["intermediate_scale"], p["storage"]) == (1.0, 1.0, "float32")
+        )
+        # relMSE against a finite reference includes the reference's own noise (its floor):
+        # compare the excess over it, which is what each renderer's error adds.
+        floor = floors[row.name] or 0.0
+        for p in points:
+            if p["row"] == row.name:
+                p["relmse_excess"] = max(p["relmse"] - floor, 1e-12)
+        curve = [
+            (p["seconds"], p["relmse_excess"])
+            for p in points
+            if p["row"] == row.name and p["renderer"] == "mitsuba"
+        ]
+        t_mi, how = equal_error_time(curve, default["relmse_excess"])
+        ratios[row.name] = t_mi / default["seconds"] if default["seconds"] > 0 else None
+        front = _pareto([(p["seconds"], p["relmse"]) for p in iv])
+        for i in front:
+            iv[i]["pareto"] = True
+        details[row.name] = {
+            "ivrom_seconds": default["seconds"],
+            "ivrom_relmse": default["relmse"],
+            "ivrom_relmse_excess": default["relmse_excess"],
+            "mitsuba_seconds_at_that_error": t_mi,
+            "how": how,
+            "reference_relmse_floor": floors[row.name],
+        }
+    return {
+        "scene": {"shape_zyx": list(cfg.tve_shape), "image": [cfg.tve_px, cfg.tve_px]},
+        "reference": {
+            "spp": int(ref.provenance.get("spp", 0)),
+            "passes": int(ref.provenance.get("passes", 0)),
+            "variant": ref.provenance.get("variant"),
+            "cache_key": key,
+            "seconds": float(ref.seconds),
+        },
+        "mitsuba_variant": mitsuba.variant,
+        "points": points,
+        "equal_error_ratio": ratios,
+        "equal_error_details": details,
+        "metric": (
+            "relmse (x − r)²/(r² + 0.01) over the medium's pixels against the converged "
+            "reference; equal-error ratios use relmse_excess = relmse − the reference's noise "
+            "floor"
+        ),
+    }
+
+
+# -- c: what skipping buys -------------------------------------------------------------------
+def skipping(cfg: BenchConfig, cache_dir: Path | None) -> dict[str, Any]:
+    """Section c: each exact shortcut against the same code with it off."""
+    from reference import reference_cached, render_reference
+
+    base = _phantom(cfg.skip_shape, cfg.skip_px)
+    prepared = prepare(base)
+    reps = cfg.repeats
+
+    def timed(scene, model="ivrom", fast=None):
+        def run():
+            r = render(scene, model, prepared=prepared, fast=fast)
+            return r.render_s, r.image
+
+        run()
+        return run
+
+    out: dict[str, Any] = {}
+    out["transparent_voxels"] = _side_by_side(
+        timed(base), timed(base, fast=FastPaths(empty_space=False)), reps
+    )
+    no_et = base.with_overrides(["ivrom.early_termination=0"])
+    out["early_ray_termination"] = _side_by_side(timed(base), timed(no_et), reps)
+    zero_i = base.with_overrides(["ivrom.w_indirect=0"])
+    out["zero_w_indirect"] = _side_by_side(
+        timed(zero_i), timed(zero_i, fast=FastPaths(zero_weight=False)), reps
+    )
+    zero_d = base.with_overrides(["ivrom.w_direct=0"])
+    out["zero_w_direct"] = _side_by_side(
+        timed(zero_d, "direct"), timed(zero_d, "direct", FastPaths(zero_weight=False)), reps
+    )
+    # Light volumes: a light across the view's slices (light_mode = volume), 12 views.
+    lv_scene = base.with_overrides(["ivrom.light_mode='volume'"])
+    betas = paper_views(cfg.skip_views)
+
+    def views(fast):
+        def run():
+            t0 = time.perf_counter()
+            img = None
+            for beta in betas:
+                s = lv_scene.with_overrides([f"camera.beta_deg={beta}", "camera.alpha_deg=0"])
+                img = render(s, "ivrom", prepared=prepared, fast=fast).image
+            return time.perf_counter() - t0, img
+
+        return run
+
+    views(FastPaths())()  # layouts of the views' axes and the light volume, outside the clock
+    out["light_volume_reuse"] = _side_by_side(
+        views(FastPaths()), views(FastPaths(reuse_light_volume=False)), reps
+    )
+    out["light_volume_reuse"]["views"] = len(betas)
+    # The reference: box crop, the majorant's bricks, the cache.
+    ref_scene = base
+
+    def ref_run(**kw):
+        def run():
+            r = render_reference(ref_scene, spp=cfg.reference_skip_spp, passes=4, seed=3, **kw)
+            return r.seconds, r.multiple
+
+        run()
+        return run
+
+    out["reference_crop"] = _side_by_side(ref_run(crop=True), ref_run(crop=False), reps)
+    out["reference_bricks"] = _side_by_side(ref_run(bricks="auto"), ref_run(bricks="off"), reps)
+    out["reference_bricks"]["note"] = "'auto' chooses bricks (per-brick majorants) by a cost model"
+    with tempfile.TemporaryDirectory() as tmp:
+        reference_cached(ref_scene, cache_dir=tmp, spp=cfg.reference_skip_spp, passes=4, seed=5)
+
+        def hit():
+            t0 = time.perf_counter()
+            r, _ = reference_cached(
+                ref_scene, cache_dir=tmp, spp=cfg.reference_skip_spp, passes=4, seed=5
+            )
+            return time.perf_counter() - t0, r.multiple
+
+        def miss():
+            t0 = time.perf_counter()
+            r, _ = reference_cached(
+                ref_scene,
+                cache_dir=tmp,
+                use_cache=False,
+                spp=cfg.reference_skip_spp,
+                passes=4,
+                seed=5,
+            )
+            return time.perf_counter() - t0, r.multiple
+
+        out["reference_cache"] = _side_by_side(hit, miss, reps)
+    out["scene"] = {"shape_zyx": list(cfg.skip_shape), "image": [cfg.skip_px, cfg.skip_px]}
+    return out
+
+
+# -- d: scaling ------------------------------------------------------------------------------
+def scaling(cfg: BenchConfig) -> dict[str, Any]:
+    """Section d: ivrom frame seconds against voxels (fixed image) and pixels (fixed volume)."""
+    from ivrom.volume import _cached
+
+    def frame(scene) -> float:
+        p = prepare(scene)
+        render(scene, "ivrom", prepared=p)
+        return min(render(scene, "ivrom", prepared=p).render_s for _ in range(cfg.repeats))
+
+    vox = []
+    for n in cfg.scaling_voxels:
+        scene = _phantom((n, n, n), cfg.scaling_voxels_px, "ivrom.storage='float16'")
+        vox.append({"n": n, "voxels": n**3, "seconds": frame(scene)})
+        _cached.cache_clear()
+    pix = []
+    n = cfg.scaling_pixels_n
+    for px in cfg.scaling_pixels:
+        scene = _phantom((n, n, n), px, "ivrom.storage='float16'")
+        pix.append({"px": px, "pixels": px * px, "seconds": frame(scene)})
+    return {
+        "model": "ivrom",
+        "storage": "float16",
+        "voxels": vox,
+        "voxel_exponent": _loglog_fit([p["voxels"] for p in vox], [p["seconds"] for p in vox]),
+        "voxels_image": [cfg.scaling_voxels_px, cfg.scaling_voxels_px],
+        "pixels": pix,
+        "pixel_exponent": _loglog_fit([p["pixels"] for p in pix], [p["seconds"] for p in pix]),
+        "pixels_volume": [n, n, n],
+    }
+
+
+# -- 3: reference speed ----------------------------------------------------------------------
+def _speed_child(params: dict[str, Any]) -> dict[str, Any]:
+    variant = params["variant"]
+    scene = _phantom(params["shape"], params["px"])
+    m = _Mitsuba(scene, variant)
+    spp = params["spp"]
+    out = {"variant": variant, "spp": spp, "image": [params["px"]] * 2}
+    for est in ("single", "multiple"):
+        _, secs = m.render(est, spp, seed=11)
+        paths = params["px"] ** 2 * spp
+        out[est] = {"seconds": secs, "paths_per_s": paths / secs if secs > 0 else None}
+    return out
+
+
+def reference_speed(cfg: BenchConfig) -> dict[str, Any]:
+    """Section 3: paths per second per Mitsuba variant, each in its own process."""
+    out: dict[str, Any] = {
+        "cuda_ad_rgb": {
+            "skipped": True,
+            "reason": "no GPU on this machine, and none lent to the session that ran the bench",
+        }
+    }
+    for variant, spp in cfg.speed_spp.items():
+        params = {"variant": variant, "shape": list(cfg.speed_shape), "px": cfg.speed_px}
+        try:
+            out[variant] = _run_child("speed", {**params, "spp": spp})
+        except (RuntimeError, subprocess.TimeoutExpired) as e:
+            out[variant] = {"skipped": True, "reason": str(e)[-500:]}
+    llvm, scalar = out.get("llvm_ad_rgb", {}), out.get("scalar_rgb", {})
+    if "single" in llvm and "single" in scalar:
+        out["llvm_over_scalar"] = {
+            est: llvm[est]["paths_per_s"] / scalar[est]["paths_per_s"]
+            for est in ("single", "multiple")
+        }
+    out["scene"] = {"shape_zyx": list(cfg.speed_shape), "image": [cfg.speed_px] * 2}
+    return out
+
+
+# -- plots and the whole run -----------------------------------------------------------------
+def _plots(data: dict[str, Any], out: Path) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    points = data["time_vs_error"]
+    ratios = data["equal_error_ratio"]
+    details = data["time_vs_error_info"]["equal_error_details"]
+    rows = list(ratios)
+    cols = 3
+    fig, axes = plt.subplots(
+        math.ceil(len(rows) / cols), cols, figsize=(12, 3.4 * math.ceil(len(rows) / cols))
+    )
+    for ax, row in zip(np.ravel(axes), rows, strict=False):
+        iv = [p for p in points if p["row"] == row and p["renderer"] == "ivrom"]
+        mi = sorted(
+            (p for p in points if p["row"] == row and p["renderer"] == "mitsuba"),
+            key=lambda p: p["seconds"],
+        )
+        err = "relmse_excess"
+        ax.loglog([p["seconds"] for p in mi], [p[err] for p in mi], "o-", label="Mitsuba (spp)")
+        for p in mi:
+            ax.annotate(str(p["spp"]), (p["seconds"], p[err]), fontsize=6)
+        ax.loglog([p["seconds"] for p in iv], [p[err] for p in iv], "s", alpha=0.5, label="IVROM")
+        front = sorted((p for p in iv if p.get("pareto")), key=lambda p: p["seconds"])
+        ax.loglog(
+            [p["seconds"] for p in front],
+            [p[err] for p in front],
+            "k--",
+            lw=1,
+            label="IVROM Pareto front",
+        )
+        d = details[row]
+        ax.plot([d["ivrom_seconds"]], [d["ivrom_relmse_excess"]], "r*", ms=9, label="IVROM default")
+        ratio = ratios[row]
+        ax.set_title(f"{row}: equal-error ratio {ratio:.3g}", fontsize=9)
+        ax.set_xlabel("seconds per frame")
+        ax.set_ylabel("relMSE − reference floor")
+    np.ravel(axes)[0].legend(fontsize=7)
+    for ax in np.ravel(axes)[len(rows) :]:
+        ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(out / "time_vs_error.png", dpi=80)
+    plt.close(fig)
+    written.append("time_vs_error.png")
+
+    sc = data["scaling"]
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 3.5))
+    a1.loglog([p["voxels"] for p in sc["voxels"]], [p["seconds"] for p in sc["voxels"]], "o-")
+    a1.set_title(f"voxels (exponent {sc['voxel_exponent']:.2f})", fontsize=9)
+    a1.set_xlabel("voxels")
+    a1.set_ylabel("seconds per frame")
+    a2.loglog([p["pixels"] for p in sc["pixels"]], [p["seconds"] for p in sc["pixels"]], "o-")
+    a2.set_title(f"pixels (exponent {sc['pixel_exponent']:.2f})", fontsize=9)
+    a2.set_xlabel("pixels")
+    fig.tight_layout()
+    fig.savefig(out / "scaling.png", dpi=80)
+    plt.close(fig)
+    written.append("scaling.png")
+
+    sk = {k: v for k, v in data["skipping"].items() if isinstance(v, dict) and "speedup" in v}
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    names = list(sk)
+    ax.barh(names, [sk[n]["speedup"] or 0 for n in names])
+    ax.axvline(1.0, color="k", lw=0.5)
+    ax.set_xscale("log")
+    ax.set_xlabel("speed-up (off / on, min of repeats)")
+    fig.tight_layout()
+    fig.savefig(out / "skipping.png", dpi=80)
+    plt.close(fig)
+    written.append("skipping.png")
+    return written
+
+
+def validate_bench_json(data: dict[str, Any]) -> None:
+    """Raise ``ValueError`` unless ``data`` has the interface keys of ``bench.json``."""
+    for key in (
+        "machine",
+        "versions",
+        "paper_workload",
+        "time_vs_error",
+        "equal_error_ratio",
+        "skipping",
+        "scaling",
+    ):
+        if key not in data:
+            raise ValueError(f"bench.json: missing {key!r}")
+    pw = data["paper_workload"]
+    for key in ("preprocess_s", "frame_s", "ratio_ivrom_over_blinn_phong", "peak_rss_mb"):
+        if key not in pw:
+            raise ValueError(f"bench.json: paper_workload lacks {key!r}")
+    for model in PAPER_MODELS:
+        if set(pw["frame_s"].get(model, {})) < {"min", "median", "max"}:
+            raise ValueError(f"bench.json: paper_workload.frame_s.{model} lacks min/median/max")
+    if not isinstance(data["time_vs_error"], list) or not data["time_vs_error"]:
+        raise ValueError("bench.json: time_vs_error must be a non-empty list of points")
+    for p in data["time_vs_error"]:
+        if not {"row", "renderer", "seconds", "relmse"} <= set(p):
+            raise ValueError(f"bench.json: time_vs_error point lacks keys: {p}")
+    for name, s in data["skipping"].items():
+        if isinstance(s, dict) and "speedup" in s and not {"on_s", "off_s"} <= set(s):
+            raise ValueError(f"bench.json: skipping.{name} lacks on_s/off_s")
+    if not {"voxel_exponent", "pixel_exponent"} <= set(data["scaling"]):
+        raise ValueError("bench.json: scaling lacks its exponents")
+
+
+def run_bench(
+    cfg: BenchConfig,
+    out: Path,
+    *,
+    cache_dir: Path | None = None,
+    sections: tuple[str, ...] = ("paper", "tve", "skipping", "scaling", "speed"),
+    log=None,
+) -> dict[str, Any]:
+    """Run the bench, write ``bench.json`` and the PNG plots into ``out``, return the data."""
+    from ivrom.atomic import write_text_atomic
+
+    out.mkdir(parents=True, exist_ok=True)
+    say = log or (lambda msg: print(msg, file=sys.stderr, flush=True))
+    t_all = time.perf_counter()
+    data: dict[str, Any] = {
+        "config": {k: v for k, v in asdict(cfg).items() if k != "speed_spp"}
+        | {"speed_spp": cfg.speed_spp},
+        "machine": machine_info(),
+        "versions": versions(),
+    }
+    steps = [
+        ("paper", "paper_workload", lambda: paper_workload(cfg)),
+        ("tve", "time_vs_error_full", lambda: time_vs_error(cfg, cache_dir)),
+        ("skipping", "skipping", lambda: skipping(cfg, cache_dir)),
+        ("scaling", "scaling", lambda: scaling(cfg)),
+        ("speed", "reference_speed", lambda: reference_speed(cfg)),
+    ]
+    for short, key, fn in steps:
+        if short not in sections:
+            continue
+        say(f"bench: {key} …")
+        t0 = time.perf_counter()
+        data[key] = fn()
+        say(f"bench: {key} done in {time.perf_counter() - t0:.1f} s")
+    if "paper" in sections and cfg.paper_float32:
+        say("bench: paper_workload_float32 …")
+        alt = replace(cfg, paper_storage="float32")
+        data["paper_workload_float32"] = paper_workload(alt)
+    tve = data.pop("time_vs_error_full", None)
+    if tve is not None:
+        data["time_vs_error"] = tve.pop("points")
+        data["equal_error_ratio"] = tve.pop("equal_error_ratio")
+        data["time_vs_error_info"] = tve
+    data["seconds"] = time.perf_counter() - t_all
+    if set(sections) >= {"paper", "tve", "skipping", "scaling"}:
+        validate_bench_json(data)
+        data["plots"] = _plots(data, out)
+    write_text_atomic(out / "bench.json", json.dumps(data, indent=2) + "\n")
+    return data
+
+
+def summary_lines(data: dict[str, Any]) -> list[str]:
+    """A short human-readable table of the headline numbers."""
+    lines = []
+    pw = data.get("paper_workload")
+    if pw:
+        shape = "×".join(str(n) for n in pw["shape_zyx"][::-1])
+        lines.append(
+            f"paper workload {shape} at {pw['image'][0]}², {pw['views']} views, {pw['storage']}:"
+        )
+        lines.append(f"  volume {pw['volume_s']:.2f} s  preprocess {pw['preprocess_s']:.2f} s")
+        for m, s in pw["frame_s"].items():
+            lines.append(
+                f"  {m:12s} min {s['min']:.3f}  median {s['median']:.3f}  max {s['max']:.3f} s"
+            )
+        lines.append(
+            f"  ivrom / blinn-phong {pw['ratio_ivrom_over_blinn_phong']:.2f}   "
+            f"peak RSS {pw['peak_rss_mb']:.0f} MB"
+        )
+    for row, r in (data.get("equal_error_ratio") or {}).items():
+        lines.append(f"equal-error ratio {row:12s} {r:.3g}")
+    for name, s in (data.get("skipping") or {}).items():
+        if isinstance(s, dict) and "speedup" in s:
+            lines.append(
+                f"skipping {name:22s} on {s['on_s']:.3f} s  off {s['off_s']:.3f} s  "
+                f"×{s['speedup']:.2f}"
+            )
+    sc = data.get("scaling")
+    if sc:
+        v_exp, p_exp = sc["voxel_exponent"], sc["pixel_exponent"]
+        lines.append(f"scaling exponents: voxels {v_exp:.2f}  pixels {p_exp:.2f}")
+    return lines
+
+
+def _child_main(kind: str, params_json: str) -> int:
+    params = json.loads(params_json)
+    result = {"paper": _paper_child, "speed": _speed_child}[kind](params)
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover - the bench's child processes
+    if len(sys.argv) == 4 and sys.argv[1] == "--child":
+        sys.exit(_child_main(sys.argv[2], sys.argv[3]))
+    sys.exit("usage: python -m experiments.bench --child KIND PARAMS (use `ivrom bench`)")

@@ -1,0 +1,1054 @@
+"""Sweeps: a grid of scene variants, each compared with its Mitsuba reference, run on Dask.
+
+A sweep file names a base scene and axes of dotted scene keys; every point of the grid is one
+:func:`experiments.compare.compare` (all decomposed rows). Points run as Dask tasks, on an
+embedded :class:`~distributed.LocalCluster` by default or on an existing cluster, and each
+finished point is appended to ``DIR/results.jsonl`` as one JSON line, so a sweep that is killed
+resumes where it stopped.
+
+The sweep file (TOML)::
+
+    base = "phantom"              # a built-in scene name or a scene TOML (relative to this file)
+    mode = "product"              # every combination; "zip": the i-th value of every axis
+    set = ["camera.width=48"]     # optional: overrides of the base, before the axes
+    [axes]                        # dotted scene keys -> lists of values
+    "camera.beta_deg" = [0, 30, 60]
+    "transfer.sigma_t" = [[0.0, 0.5, 2.0], [0.0, 1.0, 4.0]]
+    "reference.spp" = [256]       # the reference's settings live under [reference] in the scene
+    [labels]                      # optional: a name and one number per value, for tables, plots
+    "transfer.sigma_t" = { name = "density scale", values = [1, 2] }
+    [quick]                       # optional: what --quick changes besides the grid
+    set = ["reference.spp=32"]
+
+``--quick`` keeps the first and the last value of every axis (``2^k`` points of a product, two
+of a zip) and applies ``[quick].set`` to the base.
+
+Point identity: ``id`` is a SHA-256 (16 hex characters) of the base scene's content hash (after
+``set``) and the point's parameters as written (canonical JSON), so it survives a restart, and
+editing the sweep (adding a value to an axis) keeps the ids of the points it already had.
+Results are an append-only log keyed by ``id``; the last record of an id counts. A rerun skips
+every id with a record, ``ok`` or ``failed``: a failure from a bad parameter fails again the
+same way, so failed points are retried only with ``retry_failed`` (``--retry-failed``). Ids do
+not depend on the code: after changing the renderer, ``fresh`` (``--fresh``) starts over.
+
+References: the points that share a reference (the same scene apart from ``[ivrom]``, the same
+``[reference]`` settings) are chained: the first one renders it into the shared cache, the
+others start once it is there, so no reference is rendered twice (on a cluster of several
+machines the cache folder must be shared between them).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import hashlib
+import importlib.util
+import io
+import itertools
+import json
+import math
+import os
+import re
+import socket
+import sys
+import time
+import tomllib
+import traceback
+import uuid
+from collections import deque
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ivrom.atomic import write_text_atomic
+from ivrom.errors import InputError
+from ivrom.scene import Scene, builtin_scenes, load_scene, scene_from_dict
+
+__all__ = [
+    "RESULTS_FILE",
+    "SPEC_FILE",
+    "Axis",
+    "Point",
+    "SweepSpec",
+    "SweepSummary",
+    "default_workers",
+    "load_sweep",
+    "point_scene",
+    "read_results",
+    "run_point",
+    "run_sweep",
+]
+
+RESULTS_FILE = "results.jsonl"
+SPEC_FILE = "sweep.json"
+MODES = ("product", "zip")
+_TOP_KEYS = {"base", "mode", "set", "axes", "labels", "quick"}
+# BT.709 luminance weights: the energies recorded per row are mean luminances over the mask.
+_LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
+_LOG_LINES = 20
+_ADDRESS = re.compile(r"(tcp|tls)://(\[[0-9a-fA-F:]+\]|[^\s/:\[\]]+):\d{1,5}")
+_CONNECT_S = 10
+
+
+# -- the sweep file ------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Axis:
+    """One axis of the grid.
+
+    Attributes
+    ----------
+    key : str
+        A dotted scene key, ``TABLE.KEY``.
+    values : tuple
+        The values, as TOML gave them (lists stay lists), JSON-ready.
+    name : str
+        What tables and plots call the axis (default: the key).
+    numbers : tuple of float or None
+        One number per value for plots: ``[labels]``' values, else the value itself where it is
+        a number, else ``None``.
+    """
+
+    key: str
+    values: tuple[Any, ...]
+    name: str
+    numbers: tuple[float | None, ...]
+
+
+@dataclass(frozen=True)
+class Point:
+    """One point of the grid.
+
+    Attributes
+    ----------
+    index : int
+        Its position in the grid's order.
+    id : str
+        Stable identity (see the module notes).
+    params : dict
+        Axis key → value.
+    numbers : dict
+        Axis key → the value's number for plots (or ``None``).
+    """
+
+    index: int
+    id: str
+    params: dict[str, Any]
+    numbers: dict[str, float | None]
+
+    def describe(self) -> str:
+        """``key=value, …`` on one line, values in JSON."""
+        return ", ".join(f"{k}={json.dumps(v)}" for k, v in self.params.items())
+
+
+@dataclass(frozen=True)
+class SweepSpec:
+    """A parsed sweep file.
+
+    Attributes
+    ----------
+    name : str
+        The file's stem.
+    base : str
+        The base scene as written.
+    base_scene : Scene
+        The base with the file's ``set`` overrides applied.
+    mode : str
+        ``product`` or ``zip``.
+    axes : tuple of Axis
+    overrides : tuple of str
+        The ``set`` list.
+    quick_overrides : tuple of str
+        ``[quick].set``.
+    quick : bool
+        Whether this is the ``--quick`` version.
+    """
+
+    name: str
+    base: str
+    base_scene: Scene
+    mode: str
+    axes: tuple[Axis, ...]
+    overrides: tuple[str, ...] = ()
+    quick_overrides: tuple[str, ...] = ()
+    quick: bool = False
+
+    def points(self) -> list[Point]:
+        """Every point, in grid order (the last axis varies fastest in a product)."""
+        base_hash = self.base_scene.content_hash()
+        if not self.axes:
+            combos: Iterable[tuple[int, ...]] = [()]
+        elif self.mode == "product":
+            combos = itertools.product(*(range(len(a.values)) for a in self.axes))
+        else:
+            combos = ((i,) * len(self.axes) for i in range(len(self.axes[0].values)))
+        out = []
+        for index, combo in enumerate(combos):
+            params = {a.key: a.values[i] for a, i in zip(self.axes, combo, strict=True)}
+            numbers = {a.key: a.numbers[i] for a, i in zip(self.axes, combo, strict=True)}
+            out.append(Point(index, point_id(base_hash, params), params, numbers))
+        return out
+
+    def quick_version(self) -> SweepSpec:
+        """The ``--quick`` sweep: each axis cut to its first and last value, ``[quick].set``
+        applied to the base."""
+        axes = tuple(
+            dataclasses.replace(
+                a,
+                values=(a.values[0], a.values[-1]) if len(a.values) > 1 else a.values,
+                numbers=(a.numbers[0], a.numbers[-1]) if len(a.numbers) > 1 else a.numbers,
+            )
+            for a in self.axes
+        )
+        base = (
+            self.base_scene.with_overrides(self.quick_overrides)
+            if self.quick_overrides
+            else self.base_scene
+        )
+        return dataclasses.replace(self, axes=axes, base_scene=base, quick=True)
+
+    def to_json(self) -> dict[str, Any]:
+        """``sweep.json``: the spec, the base scene and every point with its id."""
+        return {
+            "name": self.name,
+            "base": self.base,
+            "base_hash": self.base_scene.content_hash(),
+            "base_toml": self.base_scene.to_toml(),
+            "mode": self.mode,
+            "quick": self.quick,
+            "set": list(self.overrides) + (list(self.quick_overrides) if self.quick else []),
+            "axes": [
+                {"key": a.key, "name": a.name, "values": list(a.values), "numbers": list(a.numbers)}
+                for a in self.axes
+            ],
+            "points": [
+                {"index": p.index, "id": p.id, "params": p.params, "numbers": p.numbers}
+                for p in self.points()
+            ],
+        }
+
+
+def point_id(base_hash: str, params: dict[str, Any]) -> str:
+    """The stable identity of a point: SHA-256 (hex, 16 chars) of the base hash and the params."""
+    text = json.dumps({"base": base_hash, "params": params}, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _scene_keys() -> dict[str, set[str]]:
+    scene = Scene()
+    return {
+        f.name: {g.name for g in dataclasses.fields(getattr(scene, f.name))}
+        for f in dataclasses.fields(Scene)
+        if dataclasses.is_dataclass(getattr(scene, f.name))
+    }
+
+
+def _check_key(key: str, where: str) -> tuple[str, str]:
+    parts = key.split(".")
+    known = _scene_keys()
+    if len(parts) != 2 or not all(parts):
+        raise InputError(f"{where}: axis {key!r} must be a dotted scene key TABLE.KEY")
+    table, name = parts
+    if table not in known:
+        raise InputError(f"{where}: axis {key!r}: unknown table [{table}]")
+    if name not in known[table]:
+        raise InputError(f"{where}: axis {key!r}: unknown key {key}")
+    return table, name
+
+
+def _json_ready(value: Any, where: str) -> Any:
+    try:
+        json.dumps(value, allow_nan=False)
+    except (TypeError, ValueError):
+        raise InputError(f"{where}: values must be numbers, strings, booleans or lists") from None
+    return value
+
+
+def _string_list(raw: Any, where: str) -> tuple[str, ...]:
+    if not isinstance(raw, list) or not all(isinstance(x, str) for x in raw):
+        raise InputError(f'{where} must be a list of "TABLE.KEY=VALUE" strings')
+    return tuple(raw)
+
+
+def _parse_axes(raw: Any, labels: Any, where: str) -> tuple[Axis, ...]:
+    if not isinstance(raw, dict):
+        raise InputError(f"{where}: [axes] must be a table of dotted keys")
+    if not isinstance(labels, dict):
+        raise InputError(f"{where}: [labels] must be a table")
+    extra = sorted(set(labels) - set(raw))
+    if extra:
+        raise InputError(f"{where}: [labels] names {extra[0]!r}, which is not an axis")
+    axes = []
+    for key, values in raw.items():
+        if isinstance(values, dict):
+            raise InputError(
+                f'{where}: axis {key!r} is a table; quote dotted keys: "{key}.KEY" = [...]'
+            )
+        _check_key(key, where)
+        if not isinstance(values, list) or not values:
+            raise InputError(f"{where}: axis {key!r} must be a non-empty list of values")
+        _json_ready(values, f"{where}: axis {key!r}")
+        label = labels.get(key, {})
+        if not isinstance(label, dict) or set(label) - {"name", "values"}:
+            raise InputError(f"{where}: labels of {key!r} must be {{ name = ..., values = [...] }}")
+        name = label.get("name", key)
+        if not isinstance(name, str):
+            raise InputError(f"{where}: labels of {key!r}: name must be a string")
+        if "values" in label:
+            numbers = label["values"]
+            if (
+                not isinstance(numbers, list)
+                or len(numbers) != len(values)
+                or not all(_is_number(x) for x in numbers)
+            ):
+                raise InputError(
+                    f"{where}: labels of {key!r}: values must be {len(values)} numbers, one per "
+                    "axis value"
+                )
+            numbers = [float(x) for x in numbers]
+        else:
+            numbers = [float(v) if _is_number(v) else None for v in values]
+        axes.append(Axis(key, tuple(values), name, tuple(numbers)))
+    return tuple(axes)
+
+
+def _is_number(x: Any) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def load_sweep(path: str | Path) -> SweepSpec:
+    """Read and check a sweep file.
+
+    Raises
+    ------
+    InputError
+        Unreadable or malformed TOML, an unknown top-level key, mode or scene key, axes of
+        different lengths in ``zip`` mode, bad labels, or a base scene that does not load.
+        (A *value* that makes a point's scene invalid is not an error here: that point fails
+        alone when it runs.)
+    """
+    path = Path(path)
+    where = f"sweep file {path}"
+    try:
+        raw = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise InputError(f"{where}: no such file") from None
+    except IsADirectoryError:
+        raise InputError(f"{where}: is a directory") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"{where}: {getattr(e, 'strerror', None) or e}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise InputError(f"{where}: malformed TOML: {e}") from None
+    unknown = sorted(set(raw) - _TOP_KEYS)
+    if unknown:
+        raise InputError(f"{where}: unknown key {unknown[0]!r} (known: {', '.join(_TOP_KEYS)})")
+    base = raw.get("base")
+    if not isinstance(base, str) or not base:
+        raise InputError(f"{where}: base must be a scene name or a scene TOML path")
+    mode = raw.get("mode", "product")
+    if mode not in MODES:
+        raise InputError(f"{where}: mode must be one of {', '.join(MODES)}, got {mode!r}")
+    overrides = _string_list(raw.get("set", []), f"{where}: set")
+    quick = raw.get("quick", {})
+    if not isinstance(quick, dict) or set(quick) - {"set"}:
+        raise InputError(f"{where}: [quick] may hold only set = [...]")
+    quick_overrides = _string_list(quick.get("set", []), f"{where}: [quick] set")
+    axes = _parse_axes(raw.get("axes", {}), raw.get("labels", {}), where)
+    if mode == "zip" and len({len(a.values) for a in axes}) > 1:
+        lengths = ", ".join(f"{a.key}: {len(a.values)}" for a in axes)
+        raise InputError(f"{where}: mode zip needs axes of one length ({lengths})")
+    located = base
+    if base not in builtin_scenes() and not Path(base).is_absolute():
+        beside = path.parent / base
+        located = str(beside) if beside.exists() else base
+    try:
+        scene = load_scene(located, overrides)
+        if quick_overrides:
+            scene.with_overrides(quick_overrides)
+    except InputError as e:
+        raise InputError(f"{where}: base: {e}") from None
+    return SweepSpec(
+        name=path.stem,
+        base=base,
+        base_scene=scene,
+        mode=mode,
+        axes=axes,
+        overrides=overrides,
+        quick_overrides=quick_overrides,
+    )
+
+
+def point_scene(base: Scene, params: dict[str, Any]) -> Scene:
+    """The base scene with a point's values set (validated like a scene file).
+
+    Raises
+    ------
+    InputError
+        A value the scene format refuses.
+    """
+    raw = base.to_dict()
+    for key, value in params.items():
+        table, name = _check_key(key, "sweep")
+        raw.setdefault(table, {})[name] = value
+    return scene_from_dict(raw, name=base.name, base_dir=base.base_dir)
+
+
+# -- one point (runs on a Dask worker) ------------------------------------------------------------
+def _finite(x: Any) -> Any:
+    """JSON-ready: non-finite floats become ``None`` (strict JSON has no NaN or infinity)."""
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_finite(v) for v in x]
+    if isinstance(x, float | np.floating):
+        return float(x) if math.isfinite(x) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    return x
+
+
+def _energy(image: np.ndarray, mask: np.ndarray, stderr: np.ndarray | None = None):
+    """Mean luminance over the mask (radiance units), and its standard error.
+
+    The standard error of the mean of ``n`` independent pixels is ``√(Σ s²) / n``; a pixel's
+    luminance error is bounded by ``Σ_c w_c s_c`` (the channels share their paths, so they are
+    correlated: the bound assumes they are fully so).
+    """
+    lum = image[mask].astype(np.float64) @ _LUMINANCE
+    n = max(int(mask.sum()), 1)
+    mean = float(lum.sum() / n)
+    if stderr is None:
+        return mean, None
+    s = stderr[mask].astype(np.float64) @ _LUMINANCE
+    return mean, float(np.sqrt(np.sum(s * s)) / n)
+
+
+def _worker_identity() -> tuple[str, int]:
+    """The Dask worker's address (or ``local``) and its thread count."""
+    try:
+        from distributed import get_worker
+
+        w = get_worker()
+        return str(w.address), int(w.state.nthreads)
+    except (ImportError, ValueError):
+        return "local", 1
+
+
+def run_point(
+    base: Scene,
+    point: Point,
+    *,
+    run: str,
+    cache_dir: str | None,
+    variant: str | None = None,
+    threads: int | None = None,
+    threads_by_worker: dict[str, int] | None = None,
+) -> dict[str, Any]:
+    """Compare one point's scene with its reference and return its ``results.jsonl`` record.
+
+    Runs on a Dask worker. Every exception is caught and returned as a ``failed`` record, so one
+    bad point cannot stop the sweep.
+
+    Parameters
+    ----------
+    base : Scene
+    point : Point
+    run : str
+        The id of the sweep run that submitted it (recorded).
+    cache_dir : str, optional
+        The shared reference cache (absolute: workers may run elsewhere).
+    variant : str, optional
+        Mitsuba variant (default: the best the worker has).
+    threads : int, optional
+        DrJit and IVROM threads; default ``threads_by_worker`` for this worker, else this
+        machine's cores divided by the worker's Dask threads.
+    threads_by_worker : dict, optional
+        Worker address → threads, computed by the driver so that workers sharing a machine share
+        its cores.
+
+    Returns
+    -------
+    dict
+        ``{"id", "index", "status": "ok" | "failed", "params", "numbers", "seconds", "worker",
+        "host", "pid", "threads", "run", "finished"}`` plus, when ``ok``, ``scene_hash``,
+        ``reference``, ``mask_pixels`` and ``rows`` (per row: ``metrics``, ``floors``,
+        ``energy`` = ``{"ivrom", "reference", "reference_stderr"}`` in radiance units,
+        ``ivrom_seconds``), or, when ``failed``, ``error`` and ``traceback``; ``log`` holds the
+        point's diagnostic lines.
+    """
+    t0 = time.perf_counter()
+    worker, nthreads = _worker_identity()
+    if threads is None:
+        threads = (threads_by_worker or {}).get(worker) or max(
+            1, (os.cpu_count() or 1) // max(nthreads, 1)
+        )
+    record: dict[str, Any] = {
+        "id": point.id,
+        "index": point.index,
+        "params": point.params,
+        "numbers": point.numbers,
+    }
+    log = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(log):
+            record.update(_compare_point(base, point, cache_dir, variant, threads))
+        record["status"] = "ok"
+    except Exception as e:
+        record["status"] = "failed"
+        record["error"] = f"{type(e).__name__}: {e}"
+        record["traceback"] = traceback.format_exc(limit=-6).splitlines()[-12:]
+    record.update(
+        {
+            "seconds": time.perf_counter() - t0,
+            "worker": worker,
+            "host": socket.gethostname(),
+            "pid": os.getpid(),
+            "threads": int(threads),
+            "run": run,
+            "finished": datetime.now(UTC).isoformat(timespec="seconds"),
+            "log": log.getvalue().splitlines()[-_LOG_LINES:],
+        }
+    )
+    return _finite(record)
+
+
+def _compare_point(
+    base: Scene, point: Point, cache_dir: str | None, variant: str | None, threads: int
+) -> dict[str, Any]:
+    from experiments.compare import compare
+
+    scene = point_scene(base, point.params)
+    settings = scene.reference
+    scene_hash = scene.content_hash()
+    if scene.ivrom.threads == 0:
+        # IVROM's default is one thread per CPU: on a worker that shares the machine that would
+        # oversubscribe it; the image does not depend on the thread count.
+        scene = scene.replace(ivrom=dataclasses.replace(scene.ivrom, threads=threads))
+    c = compare(
+        scene,
+        spp=settings.spp,
+        passes=settings.passes,
+        max_depth=settings.max_depth,
+        seed=settings.seed,
+        cache_dir=cache_dir,
+        variant=variant,
+        threads=threads,
+        progress=False,
+    )
+    prov = c.reference.provenance
+    rows = {}
+    for r in c.rows:
+        est = r.row.reference_estimator
+        ivrom_e, _ = _energy(r.image, c.mask)
+        ref_e, ref_s = _energy(c.reference.mean[est], c.mask, c.reference.stderr[est])
+        rows[r.name] = {
+            "ivrom_model": r.row.ivrom_model,
+            "reference_estimator": est,
+            "overrides": list(r.row.overrides),
+            "metrics": r.metrics,
+            "floors": r.floors,
+            "energy": {"ivrom": ivrom_e, "reference": ref_e, "reference_stderr": ref_s},
+            "ivrom_seconds": r.ivrom_seconds,
+        }
+    return {
+        "scene_hash": scene_hash,
+        "reference": {
+            "key": c.reference_key,
+            "cached": bool(c.reference.cached),
+            "seconds": float(c.reference.seconds),
+            "spp": int(prov.get("spp", 0)),
+            "passes": int(prov.get("passes", 0)),
+            "seed": settings.seed,
+            "variant": str(prov.get("variant", "")),
+        },
+        "mask_pixels": int(c.mask.sum()),
+        "rows": rows,
+    }
+
+
+# -- results ------------------------------------------------------------------------------------
+def read_results(path: str | Path, *, repair: bool = False) -> dict[str, dict[str, Any]]:
+    """The last record of each point id in a ``results.jsonl``.
+
+    Lines that are not whole JSON objects with an ``id`` are ignored: only the last line can be
+    one (a write cut off by a kill). With ``repair`` such a tail is cut off the file, so that the
+    next appended record starts on a line of its own.
+    """
+    path = Path(path)
+    if not path.is_file():
+        return {}
+    data = path.read_bytes()
+    if repair and data and not data.endswith(b"\n"):
+        cut = data.rfind(b"\n") + 1
+        with open(path, "r+b") as f:
+            f.truncate(cut)
+            f.flush()
+            os.fsync(f.fileno())
+        data = data[:cut]
+    out: dict[str, dict[str, Any]] = {}
+    for line in data.splitlines():
+        try:
+            rec = json.loads(line)
+        except (ValueError, UnicodeDecodeError):
+            continue
+        if isinstance(rec, dict) and isinstance(rec.get("id"), str):
+            out[rec["id"]] = rec
+    return out
+
+
+class _ResultsLog:
+    """Appends records to ``results.jsonl``, each flushed and fsynced: a line is whole or, cut
+    off by a kill, is the last line, which the next run removes."""
+
+    def __init__(self, path: Path) -> None:
+        try:
+            self._file = open(path, "a", encoding="utf-8")
+        except OSError as e:
+            raise InputError(f"cannot write {path}: {e.strerror or e}") from None
+
+    def append(self, record: dict[str, Any]) -> None:
+        self._file.write(json.dumps(record, allow_nan=False, separators=(",", ":")) + "\n")
+        self._file.flush()
+        os.fsync(self._file.fileno())
+
+    def close(self) -> None:
+        self._file.close()
+
+
+# -- the driver ---------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class SweepSummary:
+    """What a sweep run did.
+
+    Attributes
+    ----------
+    out : Path
+        The output folder.
+    total : int
+        Points in the sweep.
+    skipped : int
+        Points already finished by an earlier run (not run again).
+    ran, ok, failed : int
+        Points run now, and how they ended.
+    seconds : float
+        Wall seconds of this run.
+    scheduler : str
+        The scheduler's address.
+    workers : int
+        Workers the cluster had when the sweep started.
+    failed_points : tuple of (str, str)
+        ``(params, error)`` of the points that failed in this run.
+    """
+
+    out: Path
+    total: int
+    skipped: int
+    ran: int
+    ok: int
+    failed: int
+    seconds: float
+    scheduler: str
+    workers: int
+    failed_points: tuple[tuple[str, str], ...] = field(default=())
+
+    def to_json(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["out"] = str(self.out)
+        d["failed_points"] = [list(x) for x in self.failed_points]
+        return d
+
+
+def default_workers() -> int:
+    """Workers of the embedded cluster: ``min(2, cores)``; each gets ``cores // workers``
+    DrJit threads."""
+    return max(1, min(2, os.cpu_count() or 1))
+
+
+def _reference_group(base: Scene, point: Point) -> str | None:
+    """What decides a point's reference (its scene without ``[ivrom]`` and its ``[reference]``
+    settings), or ``None`` if its scene does not build (it then runs, and fails, alone)."""
+    from reference.estimators import reference_scene
+
+    try:
+        scene = point_scene(base, point.params)
+    except InputError:
+        return None
+    r = scene.reference
+    return f"{reference_scene(scene).content_hash()}:{r.spp}:{r.passes}:{r.seed}:{r.max_depth}"
+
+
+@contextlib.contextmanager
+def _client(scheduler: str | None, workers: int | None, dashboard: bool):
+    from distributed import Client, LocalCluster
+
+    if scheduler is not None:
+        if not _ADDRESS.fullmatch(scheduler):
+            raise InputError(f"--scheduler {scheduler!r}: expected tcp://HOST:PORT")
+        try:
+            client = Client(scheduler, timeout=f"{_CONNECT_S}s")
+        except (OSError, TimeoutError, ValueError) as e:
+            raise InputError(f"--scheduler {scheduler}: cannot connect ({e})") from None
+        try:
+            yield client
+        finally:
+            client.close()
+        return
+    if dashboard and importlib.util.find_spec("bokeh") is None:
+        # Without bokeh Dask starts no dashboard and says so only in a debug log.
+        raise InputError("--dashboard needs the bokeh package, which is not installed")
+    n = workers if workers is not None else default_workers()
+    cluster = LocalCluster(
+        n_workers=n,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address=":0" if dashboard else None,
+    )
+    try:
+        client = Client(cluster)
+        try:
+            if dashboard:
+                print(f"sweep: dashboard at {client.dashboard_link}", file=sys.stderr)
+            yield client
+        finally:
+            client.close()
+    finally:
+        cluster.close()
+
+
+def _threads_by_worker(client) -> dict[str, int]:
+    """Worker address → DrJit/IVROM threads: the machine's cores shared by all Dask threads of
+    the workers on that machine (Dask sets OMP/MKL threads to 1 in its workers; DrJit ignores
+    that, so it is told explicitly)."""
+    info = client.scheduler_info(n_workers=-1)["workers"]
+    cpus = client.run(os.cpu_count)
+    per_host: dict[str, int] = {}
+    for w in info.values():
+        per_host[w["host"]] = per_host.get(w["host"], 0) + int(w["nthreads"])
+    return {
+        addr: max(1, int(cpus.get(addr) or 1) // max(per_host[w["host"]], 1))
+        for addr, w in info.items()
+    }
+
+
+def _progress(total: int, enabled: bool | None):
+    from tqdm import tqdm
+
+    disable = not sys.stderr.isatty() if enabled is None else not enabled
+    return tqdm(total=total, unit="point", desc="sweep", file=sys.stderr, disable=disable)
+
+
+def run_sweep(
+    spec: SweepSpec,
+    out: str | Path,
+    *,
+    client=None,
+    scheduler: str | None = None,
+    workers: int | None = None,
+    threads: int | None = None,
+    dashboard: bool = False,
+    cache_dir: str | Path | None = None,
+    variant: str | None = None,
+    retry_failed: bool = False,
+    fresh: bool = False,
+    progress: bool | None = None,
+    on_record: Callable[[dict[str, Any]], None] | None = None,
+) -> SweepSummary:
+    """Run every unfinished point of a sweep on Dask, appending each result as it finishes.
+
+    Parameters
+    ----------
+    spec : SweepSpec
+    out : str or Path
+        Output folder: ``sweep.json`` (the spec and its points) and ``results.jsonl``.
+    client : distributed.Client, optional
+        Use this client (and its cluster) as it is.
+    scheduler : str, optional
+        ``tcp://HOST:PORT`` of a running scheduler; default: an embedded ``LocalCluster``.
+    workers : int, optional
+        Workers of the embedded cluster (default :func:`default_workers`), one thread each.
+    threads : int, optional
+        DrJit and IVROM threads per point (default: the worker's share of its machine's cores).
+    dashboard : bool
+        Serve the embedded cluster's dashboard (on a free port; its link is printed).
+    cache_dir : str or Path, optional
+        The reference cache (default ``$IVROM_CACHE`` or ``~/.cache/ivrom``); workers must see it.
+    variant : str, optional
+        Mitsuba variant for every point (default: each worker's best).
+    retry_failed : bool
+        Run points again whose last record is ``failed``.
+    fresh : bool
+        Start over: delete ``results.jsonl`` first. Ids do not change with the code, so after a
+        change of the renderer or the reference a resumed sweep would keep the old results.
+    progress : bool, optional
+        A progress bar on stderr (default: when stderr is a terminal).
+    on_record : callable, optional
+        Called with each record after it is written.
+
+    Returns
+    -------
+    SweepSummary
+
+    Raises
+    ------
+    InputError
+        The output folder cannot be written or the scheduler cannot be reached.
+    """
+    from reference.cache import default_cache_dir
+
+    t0 = time.perf_counter()
+    out = Path(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InputError(f"cannot create output folder {out}: {e.strerror or e}") from None
+    points = _unique(spec.points())
+    write_text_atomic(out / SPEC_FILE, json.dumps(spec.to_json(), indent=1) + "\n")
+    if fresh:
+        with contextlib.suppress(FileNotFoundError):
+            (out / RESULTS_FILE).unlink()
+    done = read_results(out / RESULTS_FILE, repair=True)
+    finished = {"ok"} | (set() if retry_failed else {"failed"})
+    todo = [p for p in points if done.get(p.id, {}).get("status") not in finished]
+    cache = str(Path(cache_dir if cache_dir is not None else default_cache_dir()).resolve())
+    run = uuid.uuid4().hex[:12]
+    base = spec.base_scene
+
+    groups: dict[str, deque[Point]] = {}
+    order: list[deque[Point]] = []
+    for p in todo:
+        g = _reference_group(base, p) or f"alone:{p.id}"
+        if g not in groups:
+            groups[g] = deque()
+            order.append(groups[g])
+        groups[g].append(p)
+
+    ok = failed = 0
+    failures: list[tuple[str, str]] = []
+    address, n_workers = "", 0
+    if todo:
+        with contextlib.ExitStack() as stack:
+            active = client or stack.enter_context(_client(scheduler, workers, dashboard))
+            log = _ResultsLog(out / RESULTS_FILE)
+            stack.callback(log.close)
+            if scheduler is not None:
+                try:
+                    active.wait_for_workers(1, timeout=60)
+                except TimeoutError:
+                    raise InputError(f"--scheduler {scheduler}: no workers within 60 s") from None
+            address = str(active.scheduler.address)
+            n_workers = len(active.scheduler_info(n_workers=-1)["workers"])
+            kwargs = {
+                "run": run,
+                "cache_dir": cache,
+                "variant": variant,
+                "threads": threads,
+                "threads_by_worker": _threads_by_worker(active),
+            }
+            ok, failed = _drive(active, order, base, log, progress, failures, on_record, kwargs)
+    return SweepSummary(
+        out=out,
+        total=len(points),
+        skipped=len(points) - len(todo),
+        ran=ok + failed,
+        ok=ok,
+        failed=failed,
+        seconds=time.perf_counter() - t0,
+        scheduler=address,
+        workers=n_workers,
+        failed_points=tuple(failures),
+    )
+
+
+def _unique(points: Sequence[Point]) -> list[Point]:
+    """Points with distinct ids (an axis listing a value twice gives the same point twice)."""
+    seen: set[str] = set()
+    out = []
+    for p in points:
+        if p.id not in seen:
+            seen.add(p.id)
+            out.append(p)
+    return out
+
+
+def _drive(client, order, base, log, progress, failures, on_record, kwargs) -> tuple[int, int]:
+    """Submit each reference group's first point, then its others once the reference is in the
+    cache; write records as they finish."""
+    from distributed import as_completed
+
+    pending: dict[str, tuple[Point, deque[Point]]] = {}
+
+    def submit(p: Point, queue: deque[Point]):
+        f = client.submit(run_point, base, p, key=f"ivrom-point-{p.id}-{kwargs['run']}", **kwargs)
+        pending[f.key] = (p, queue)
+        return f
+
+    first = [submit(q.popleft(), q) for q in order]
+    ok = failed = 0
+    total = sum(len(q) for q in order) + len(first)
+    with _progress(total, progress) as bar:
+        stream = as_completed(first)
+        for future in stream:
+            point, queue = pending.pop(future.key)
+            try:
+                record = future.result()
+            except Exception as e:  # the task itself died (a killed worker, a lost connection)
+                record = _finite(
+                    {
+                        "id": point.id,
+                        "index": point.index,
+                        "params": point.params,
+                        "numbers": point.numbers,
+                        "status": "failed",
+                        "error": f"{type(e).__name__}: {e}",
+                        "worker": None,
+                        "run": kwargs["run"],
+                        "finished": datetime.now(UTC).isoformat(timespec="seconds"),
+                    }
+                )
+            future.release()
+            log.append(record)
+            if record["status"] == "ok":
+                ok += 1
+                # The reference is in the cache now: the rest of the group can run in parallel.
+                while queue:
+                    stream.add(submit(queue.popleft(), queue))
+            else:
+                failed += 1
+                failures.append((point.describe(), str(record.get("error"))))
+                if queue:
+                    stream.add(submit(queue.popleft(), queue))
+            if on_record is not None:
+                on_record(record)
+            bar.set_postfix(failed=failed, refresh=False)
+            bar.update(1)
+    return ok, failed
+
+
+# -- command line -------------------------------------------------------------------------------
+def add_sweep_commands(sub) -> None:
+    """Register ``sweep`` and ``plot`` on the ``ivrom`` parser's subparsers."""
+    import argparse
+
+    from reference.cli import _add_cache_dir
+    from reference.variant import VARIANTS
+
+    def positive(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = 0
+        if value < 1:
+            raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+        return value
+
+    p = sub.add_parser(
+        "sweep",
+        help="a grid of comparisons from a sweep file, on Dask (embedded or a cluster)",
+        description=(
+            "Run every point of a sweep file (a base scene and axes of dotted scene keys) as one "
+            "comparison, on an embedded Dask LocalCluster or an existing cluster. Each finished "
+            "point is appended to DIR/results.jsonl; a rerun skips finished points. Exit status "
+            "1 if a point failed."
+        ),
+    )
+    p.add_argument("sweep", help="sweep TOML file")
+    p.add_argument("--scheduler", metavar="ADDR", help="tcp://HOST:PORT of a running scheduler")
+    p.add_argument(
+        "--workers",
+        type=positive,
+        help=f"workers of the embedded cluster (default {default_workers()} here)",
+    )
+    p.add_argument(
+        "--threads", type=positive, help="DrJit/IVROM threads per point (default: cores shared)"
+    )
+    p.add_argument("--dashboard", action="store_true", help="serve the embedded dashboard")
+    p.add_argument("--out", type=Path, help="output folder (default results/SWEEP[-quick])")
+    p.add_argument(
+        "--quick", action="store_true", help="first and last value of each axis, [quick].set"
+    )
+    p.add_argument("--retry-failed", action="store_true", help="run failed points again")
+    p.add_argument(
+        "--fresh", action="store_true", help="start over: delete DIR/results.jsonl first"
+    )
+    p.add_argument("--plot", action="store_true", help="then write tracking.png and .json")
+    p.add_argument("--variant", choices=VARIANTS, help="Mitsuba variant (default: probe)")
+    _add_cache_dir(p)
+    p.add_argument(
+        "--progress",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="progress bar on stderr (default: if a terminal)",
+    )
+    p.add_argument("--json", action="store_true", help="print the summary as JSON on stdout")
+    p.set_defaults(func=_cmd_sweep)
+
+    p = sub.add_parser(
+        "plot", help="the tracking study of a sweep folder: tracking.png and tracking.json"
+    )
+    p.add_argument("dir", type=Path, help="a sweep's output folder")
+    p.add_argument("--json", action="store_true", help="print tracking.json on stdout")
+    p.set_defaults(func=_cmd_plot)
+
+
+def _cmd_sweep(args) -> int:
+    from ivrom.cli import check_writable
+
+    if args.scheduler is not None and (args.workers is not None or args.dashboard):
+        raise InputError("--workers and --dashboard apply to the embedded cluster, not --scheduler")
+    spec = load_sweep(args.sweep)
+    if args.quick:
+        spec = spec.quick_version()
+    out = args.out or Path("results") / (spec.name + ("-quick" if spec.quick else ""))
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InputError(f"cannot create output folder {out}: {e.strerror or e}") from None
+    check_writable(out / RESULTS_FILE)
+    summary = run_sweep(
+        spec,
+        out,
+        scheduler=args.scheduler,
+        workers=args.workers,
+        threads=args.threads,
+        dashboard=args.dashboard,
+        cache_dir=args.cache_dir,
+        variant=args.variant,
+        retry_failed=args.retry_failed,
+        fresh=args.fresh,
+        progress=args.progress,
+    )
+    data = summary.to_json()
+    lines = [
+        f"sweep {spec.name}: {summary.total} points, {summary.skipped} already done, "
+        f"{summary.ran} run now ({summary.ok} ok, {summary.failed} failed) in "
+        f"{summary.seconds:.1f} s on {summary.workers or 'no'} workers"
+    ]
+    lines += [f"  failed: {params}: {error}" for params, error in summary.failed_points]
+    if args.plot:
+        from experiments.tracking import plot_tracking, summary_lines
+
+        png, _, result = plot_tracking(out)
+        data["tracking"] = result
+        lines += [*summary_lines(result), f"wrote {png}"]
+    if args.json:
+        print(json.dumps(data, indent=2))
+    else:
+        print("\n".join(lines))
+    print(f"results in {out / RESULTS_FILE}", file=sys.stderr)
+    return 1 if summary.failed else 0
+
+
+def _cmd_plot(args) -> int:
+    from experiments.tracking import plot_tracking, summary_lines
+
+    png, js, result = plot_tracking(args.dir)
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        print("\n".join(summary_lines(result)))
+        print(f"wrote {png} and {js}", file=sys.stderr)
+    return 0
