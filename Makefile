@@ -29,6 +29,7 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q
 	$(BIN)/ivrom sweep experiments/sweeps/tracking.toml --quick --fresh --out results/tracking-quick
 	$(BIN)/ivrom regress
+	$(BIN)/ivrom stress --quick --out results/stress-quick
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from ivrom import load_scene, prepare, render
-from ivrom.render import FastPaths
+from ivrom.render import FastPaths, prepare_view
 from ivrom.scene import Scene
 
 __all__ = ["PRESETS", "BenchConfig", "run_bench", "validate_bench_json"]
@@ -310,24 +310,29 @@ def _paper_child(params: dict[str, Any]) -> dict[str, Any]:
     t0 = time.perf_counter()
     load_volume(base)
     volume_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    load_before = os.getloadavg()[0]
+    t0, c0 = time.perf_counter(), time.process_time()
     prepared = prepare(base)
     geometry = prepared.geometry
     axes = set()
     for beta in paper_views(params["views"]):
         scene = base.with_overrides([f"camera.beta_deg={beta}"])
         axes.add(factorize(geometry, scene.view_direction).axis)
-    for axis in sorted(axes):
-        prepared.layout(axis, storage, gradients=True, threads=base.ivrom.threads)
+        for model in PAPER_MODELS:
+            prepare_view(scene, model, prepared=prepared)
     preprocess_s = time.perf_counter() - t0
+    preprocess_cpu_s = time.process_time() - c0
     frames: dict[str, list[float]] = {m: [] for m in PAPER_MODELS}
+    cpu: dict[str, list[float]] = {m: [] for m in PAPER_MODELS}
     directions = []
     means = {}
     for beta in paper_views(params["views"]):
         scene = base.with_overrides([f"camera.beta_deg={beta}"])
         directions.append([round(float(c), 12) for c in scene.view_direction])
         for model in PAPER_MODELS:
+            c0 = time.process_time()
             r = render(scene, model, prepared=prepared)
+            cpu[model].append(time.process_time() - c0)
             frames[model].append(r.render_s)
             means[model] = float(r.image.mean())
     rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
@@ -341,11 +346,19 @@ def _paper_child(params: dict[str, Any]) -> dict[str, Any]:
         "volume_s": volume_s,
         "preprocess_s": preprocess_s,
         "preprocess_note": (
-            "classification into the principal axis' layout and gradients (prepare); the "
-            "phantom's generation is volume_s"
+            "classification into each principal axis' layout, gradients and light volumes "
+            "(prepare_view for every view); the phantom's generation is volume_s"
         ),
+        "principal_axes": sorted(int(a) for a in axes),
         "frame_s": frame_s,
         "frame_s_all": frames,
+        "preprocess_cpu_s": preprocess_cpu_s,
+        "frame_cpu_s": {m: _stats(ts) for m, ts in cpu.items()},
+        "cpu_note": (
+            "process CPU seconds (all threads): on a machine shared with other jobs they show "
+            "the work done, which wall seconds do not"
+        ),
+        "load_average": [load_before, os.getloadavg()[0]],
         "ratio_ivrom_over_blinn_phong": frame_s["ivrom"]["median"]
         / frame_s["blinn-phong"]["median"],
         "peak_rss_mb": rss_mb,
@@ -381,11 +394,6 @@ def paper_workload(cfg: BenchConfig) -> dict[str, Any]:
         "ratio_ivrom_over_blinn_phong": 1.5,
         "peak_rss_mb": 2048.0,
     }
-    if out["distinct_view_directions"] == 1 and cfg.paper_views > 1:
-        out["views_note"] = (
-            "with the default view (0, 0, -1) rotated by alpha = -90 deg about X and then by beta "
-            "about Y (DESIGN.md §1), every view travels along -y: the 12 frames are one image"
-        )
     return out
 
 
@@ -443,9 +451,9 @@ def _pareto(points: list[tuple[float, float]]) -> list[int]:
 
 
 def equal_error_time(curve: list[tuple[float, float]], error: float) -> tuple[float, str]:
-    """Seconds at which a (seconds, error) curve reaches ``error``: log-log interpolation between
-    the bracketing points, or extrapolation with error ∝ 1/time (Monte Carlo's rate) beyond
-    them; the second value says which."""
+    """Where a ``(x, error)`` curve reaches ``error`` (``x`` seconds or samples): log-log
+    interpolation between the bracketing points, or extrapolation with error ∝ 1/x (Monte
+    Carlo's rate) beyond them; the second value says which."""
     pts = sorted(curve)
     if not pts:
         return math.nan, "none"
@@ -455,9 +463,37 @@ def equal_error_time(curve: list[tuple[float, float]], error: float) -> tuple[fl
             return math.exp(math.log(t0) + f * (math.log(t1) - math.log(t0))), "interpolated"
     if error >= pts[0][1]:
         t, e = pts[0]
-        return t * e / error, "extrapolated below the fewest spp (error ∝ 1/time)"
+        return t * e / error, "extrapolated below the first point (error ∝ 1/samples)"
     t, e = pts[-1]
-    return t * e / error, "extrapolated beyond the most spp (error ∝ 1/time)"
+    return t * e / error, "extrapolated beyond the last point (error ∝ 1/samples)"
+
+
+def mitsuba_time_at(points: list[dict[str, Any]], error: float) -> tuple:
+    """Mitsuba's seconds to reach ``error``.
+
+    The spp at which its error curve reaches ``error`` (:func:`equal_error_time` over
+    ``(spp, relmse_excess)``), timed by the monotone envelope of its timings: ``n`` spp take at
+    most the fastest measured render with at least ``n`` spp (a noisy machine's single timings
+    are not monotone), log-log interpolated between measured spp. Below one sample per pixel
+    (one spp is already more accurate) the one-spp time is returned, an upper bound.
+
+    Returns
+    -------
+    (seconds, spp, envelope ``[[spp, seconds], ...]``, how)
+    """
+    pts = sorted((p["spp"], p["seconds"]) for p in points)
+    spp = np.array([q[0] for q in pts], dtype=float)
+    env = np.minimum.accumulate(np.array([q[1] for q in pts], dtype=float)[::-1])[::-1]
+    spp_at, how = equal_error_time([(p["spp"], p["relmse_excess"]) for p in points], error)
+    if spp_at <= spp[0]:
+        t = float(env[0])
+        if spp_at < spp[0]:
+            how = "upper bound: one spp is already more accurate"
+    elif spp_at >= spp[-1]:
+        t = float(env[-1] * spp_at / spp[-1])
+    else:
+        t = float(np.exp(np.interp(np.log(spp_at), np.log(spp), np.log(env))))
+    return t, spp_at, [[float(a), float(b)] for a, b in zip(spp, env, strict=True)], how
 
 
 def time_vs_error(cfg: BenchConfig, cache_dir: Path | None) -> dict[str, Any]:
@@ -541,12 +577,8 @@ def time_vs_error(cfg: BenchConfig, cache_dir: Path | None) -> dict[str, Any]:
         for p in points:
             if p["row"] == row.name:
                 p["relmse_excess"] = max(p["relmse"] - floor, 1e-12)
-        curve = [
-            (p["seconds"], p["relmse_excess"])
-            for p in points
-            if p["row"] == row.name and p["renderer"] == "mitsuba"
-        ]
-        t_mi, how = equal_error_time(curve, default["relmse_excess"])
+        mi = [p for p in points if p["row"] == row.name and p["renderer"] == "mitsuba"]
+        t_mi, spp_at, envelope, how = mitsuba_time_at(mi, default["relmse_excess"])
         ratios[row.name] = t_mi / default["seconds"] if default["seconds"] > 0 else None
         front = _pareto([(p["seconds"], p["relmse"]) for p in iv])
         for i in front:
@@ -556,6 +588,8 @@ def time_vs_error(cfg: BenchConfig, cache_dir: Path | None) -> dict[str, Any]:
             "ivrom_relmse": default["relmse"],
             "ivrom_relmse_excess": default["relmse_excess"],
             "mitsuba_seconds_at_that_error": t_mi,
+            "mitsuba_spp_at_that_error": spp_at,
+            "mitsuba_time_envelope": envelope,
             "how": how,
             "reference_relmse_floor": floors[row.name],
         }
@@ -762,7 +796,7 @@ def _plots(data: dict[str, Any], out: Path) -> list[str]:
         iv = [p for p in points if p["row"] == row and p["renderer"] == "ivrom"]
         mi = sorted(
             (p for p in points if p["row"] == row and p["renderer"] == "mitsuba"),
-            key=lambda p: p["seconds"],
+            key=lambda p: p["spp"],
         )
         err = "relmse_excess"
         ax.loglog([p["seconds"] for p in mi], [p[err] for p in mi], "o-", label="Mitsuba (spp)")

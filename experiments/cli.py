@@ -1,4 +1,5 @@
-"""``ivrom compare``, ``metrics``, ``bench`` and ``regress``: the comparator's command line."""
+"""``ivrom compare``, ``metrics``, ``bench``, ``regress`` and ``calibrate``: the comparator's
+command line."""
 
 from __future__ import annotations
 
@@ -147,7 +148,8 @@ def _cmd_metrics(args: argparse.Namespace) -> int:
 
 
 def add_experiment_commands(sub) -> None:
-    """Register ``compare``, ``metrics``, ``bench`` and ``regress`` on the ``ivrom`` parser."""
+    """Register ``compare``, ``metrics``, ``bench``, ``regress`` and ``calibrate`` on the
+    ``ivrom`` parser."""
     from reference.cli import _add_cache_dir
 
     p = sub.add_parser(
@@ -228,6 +230,12 @@ def add_experiment_commands(sub) -> None:
     p.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
     p.set_defaults(func=_cmd_regress)
 
+    _add_calibrate_command(sub)
+
+    from experiments.stress import add_stress_command
+
+    add_stress_command(sub)
+
 
 def _cmd_bench(args: argparse.Namespace) -> int:
     from experiments.bench import PRESETS, run_bench, summary_lines
@@ -267,3 +275,100 @@ def _cmd_regress(args: argparse.Namespace) -> int:
     else:
         print("\n".join(format_report(report)))
     return 1 if report.failed else 0
+
+
+def _add_calibrate_command(sub) -> None:
+    """Register ``calibrate`` (its work lives in :mod:`experiments.calibrate`)."""
+    from reference.cli import _add_cache_dir
+
+    p = sub.add_parser(
+        "calibrate",
+        help="fit IVROM's parameters to Mitsuba's multiple scattering; score held-out views",
+        description=(
+            "Fit ivrom.w_direct, ivrom.w_indirect, transfer.sigma_i_ratio, "
+            "ivrom.specular_exponent and ivrom.indirect_post to the reference's multiple "
+            "scattering on training views (bounded Powell), report the held-out views' error "
+            "before and after next to the noise floor and the Blinn-Phong baseline, and write "
+            "the calibrated scene as TOML. VIEWS: comma-separated BETA (degrees, at the "
+            "scene's alpha) or ALPHA/BETA items, optionally prefixed 'beta:', e.g. "
+            "beta:0,90,180 or -90/0,-60/90."
+        ),
+    )
+    add_scene_arguments(p)
+    p.add_argument("--train-views", metavar="VIEWS", help="training views (default beta:0,90,180)")
+    p.add_argument("--test-views", metavar="VIEWS", help="held-out views (default beta:45,135,270)")
+    p.add_argument(
+        "--objective",
+        choices=("relmse", "flip"),
+        default="relmse",
+        help="mean relMSE or HDR-FLIP over the training views (default relmse)",
+    )
+    p.add_argument("--out", help="calibrated scene TOML (default SCENE-calibrated.toml)")
+    p.add_argument("--spp", type=_positive_int, help="reference spp (default: reference.spp)")
+    p.add_argument(
+        "--passes", type=_positive_int, help="reference passes (default: reference.passes)"
+    )
+    p.add_argument("--seed", type=int, help="reference seed (default: reference.seed)")
+    p.add_argument(
+        "--max-evals",
+        type=_positive_int,
+        default=200,
+        help="evaluation cap of each Powell run (default 200)",
+    )
+    p.add_argument("--variant", help="Mitsuba variant (default: best that works)")
+    p.add_argument("--threads", type=_positive_int, help="DrJit threads")
+    p.add_argument("--no-cache", action="store_true", help="render the references anew")
+    _add_cache_dir(p)
+    p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
+    p.set_defaults(func=_cmd_calibrate)
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from experiments.calibrate import (
+        CalibrationSettings,
+        calibrate,
+        default_views,
+        parse_views,
+        summary_lines,
+    )
+    from ivrom.atomic import write_text_atomic
+    from reference.cli import resolve_reference_flags
+
+    scene = scene_from_args(args)
+    train, test = default_views(scene)
+    alpha = scene.camera.alpha_deg
+    if args.train_views is not None:
+        train = parse_views(args.train_views, alpha, where="--train-views")
+    if args.test_views is not None:
+        test = parse_views(args.test_views, alpha, where="--test-views")
+    out = check_writable(args.out or f"{scene.name}-calibrated.toml")
+    flags = resolve_reference_flags(args, scene)
+    if flags["max_depth"] != -1:
+        raise InputError(
+            "reference.max_depth: ivrom calibrate fits the unbounded estimator only (use -1)"
+        )
+    settings = CalibrationSettings(
+        train_views=train,
+        test_views=test,
+        objective=args.objective,
+        spp=flags["spp"],
+        passes=flags["passes"],
+        seed=flags["seed"],
+        max_evals=args.max_evals,
+    )
+    result = calibrate(
+        scene,
+        settings,
+        cache_dir=args.cache_dir,
+        use_cache=not args.no_cache,
+        variant=args.variant,
+        threads=args.threads,
+    )
+    write_text_atomic(out, result.to_toml(out.parent))
+    data = {**result.to_json(), "output": str(out)}
+    if args.json:
+        print(json.dumps(data, indent=2))
+    else:
+        print("\n".join(summary_lines(result)))
+        print(f"wrote {out}", file=sys.stderr)
+    return 0

@@ -376,4 +376,3 @@ def _accumulate(acc, rows, cols, colour, weight, tv, trans, behind: bool) -> Non
         if behind:
             dst *= trans
         dst += tmp
-

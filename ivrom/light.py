@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ivrom.classification import as_storage
 from ivrom.frames import VolumeGeometry
 from ivrom.shearwarp import (
     ImagePlane,
@@ -145,7 +146,8 @@ class LightPropagator:
 
 @dataclass(frozen=True)
 class LightVolume:
-    """Per-voxel light, arrays ``[z, y, x]`` float32.
+    """Per-voxel light, arrays ``[z, y, x]`` (views of the light's sweep order; float32, or
+    float16 with that storage).
 
     Attributes
     ----------
@@ -171,6 +173,7 @@ def light_volume(
     indirect: bool,
     indirect_post: bool,
     layout=None,
+    dtype=np.float32,
 ) -> LightVolume:
     """Sweep the volume along the light's own principal axis and store the light per voxel.
 
@@ -185,6 +188,8 @@ def light_volume(
         ``paper``: the light before the slab (eq. 16's ``I_pre``).
     layout : AxisLayout, optional
         The classified layout of the light's principal axis (its padded σ_t and slice boxes).
+    dtype : numpy dtype
+        Storage of the result (float16 halves its memory; the values lie in [0, 1]).
     """
     fac = factorize(geometry, d_l)
     nk, nj, ni = fac.shape
@@ -212,8 +217,8 @@ def light_volume(
     pos = (np.arange(nk) + 0.5) / h
     slab_of = np.clip(np.floor(pos).astype(int), 0, kappa.size - 1)
     depth_in = np.clip(pos - slab_of, 0.0, 1.0)
-    direct = np.empty((nk, nj, ni), dtype=np.float32)
-    ind = np.empty((nk, nj, ni), dtype=np.float32) if indirect else None
+    direct = np.empty((nk, nj, ni), dtype=dtype)
+    ind = np.empty((nk, nj, ni), dtype=dtype) if indirect else None
     for q, kq in enumerate(kappa):
         k0, k1, w = _bracket(kq, nk)
         box = _union(bounds[k0], bounds[k1]) if w > 0 else bounds[k0]
@@ -230,13 +235,14 @@ def light_volume(
             if shadow == "exact":
                 depth = ds_l * np.float32(depth_in[k])
                 t_pre = t_pre * np.exp(-sig[k].astype(np.float32) * depth)
-            direct[k] = t_pre
+            direct[k] = as_storage(t_pre, dtype, dim=True)
             if indirect:
-                ind[k] = prop.indirect(read_c, (0, 0), (nj, ni))
+                ind[k] = as_storage(prop.indirect(read_c, (0, 0), (nj, ni)), dtype, dim=True)
         prop.end()
+    # Views of the light-frame arrays: each view axis copies what it needs into its own layout.
     return LightVolume(
-        direct=np.ascontiguousarray(fac.unarrange(direct)),
-        indirect=None if ind is None else np.ascontiguousarray(fac.unarrange(ind)),
+        direct=fac.unarrange(direct),
+        indirect=None if ind is None else fac.unarrange(ind),
     )
 
 

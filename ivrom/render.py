@@ -21,9 +21,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ivrom.classification import (
+    STORAGE,
     AxisLayout,
+    _slices,
     add_gradients,
     as_float32,
+    as_storage,
     build_layout,
     coarsen_layout,
     slice_shading,
@@ -44,6 +47,7 @@ __all__ = [
     "Rendering",
     "choose_light_mode",
     "prepare",
+    "prepare_view",
     "render",
 ]
 
@@ -247,17 +251,7 @@ def render(
     view = scene.view(geometry)
     d_v, d_l = view.d_v, scene.light_direction
 
-    lit = model in ("direct", "ivrom")
-    shaded = model in ("blinn-phong", "direct", "ivrom") and (
-        settings.w_direct > 0 or not fast.zero_weight
-    )
-    want_indirect = model in ("indirect", "ivrom") and (
-        settings.w_indirect > 0 or not fast.zero_weight
-    )
-    want_direct = model != "indirect"
-    needs_light = lit or want_indirect
-    light_mode = choose_light_mode(scene, geometry) if needs_light else "none"
-
+    lit, shaded, want_indirect, want_direct, light_mode = _needs(scene, model, fast, geometry)
     fac = factorize(geometry, d_v)
     m = round(1.0 / settings.intermediate_scale)
     layout = prepared.layout(
@@ -345,6 +339,43 @@ def render(
         preprocess_s=prepared.seconds,
         render_s=render_s,
     )
+
+
+def _needs(scene: Scene, model: str, fast: FastPaths, geometry: VolumeGeometry) -> tuple:
+    """What a model needs for this scene: ``(lit, shaded, indirect, direct, light_mode)``."""
+    settings = scene.ivrom
+    lit = model in ("direct", "ivrom")
+    shaded = model in ("blinn-phong", "direct", "ivrom") and (
+        settings.w_direct > 0 or not fast.zero_weight
+    )
+    want_indirect = model in ("indirect", "ivrom") and (
+        settings.w_indirect > 0 or not fast.zero_weight
+    )
+    light_mode = choose_light_mode(scene, geometry) if lit or want_indirect else "none"
+    return lit, shaded, want_indirect, model != "indirect", light_mode
+
+
+def prepare_view(
+    scene: Scene,
+    model: str = "ivrom",
+    *,
+    prepared: Prepared | None = None,
+    fast: FastPaths | None = None,
+) -> Prepared:
+    """Do a view's per-volume work ahead of it: its principal axis' layout (with gradients if
+    the model shades) and, when its light needs one, the light volume in that layout. What
+    :func:`render` would otherwise do on the view's first frame; shared by later views."""
+    fast = fast or FastPaths()
+    prepared = prepared or prepare(scene)
+    settings = scene.ivrom
+    geometry = prepared.geometry
+    lit, shaded, want_indirect, _, light_mode = _needs(scene, model, fast, geometry)
+    axis = factorize(geometry, scene.view_direction).axis
+    m = round(1.0 / settings.intermediate_scale)
+    prepared.layout(axis, settings.storage, m, gradients=shaded, threads=settings.threads)
+    if light_mode == "volume":
+        _light_layout(prepared, scene, axis, m, fast, lit, want_indirect)
+    return prepared
 
 
 class _Source:
@@ -464,6 +495,7 @@ def _light_volume(
             indirect=indirect,
             indirect_post=s.indirect_post,
             layout=layout,
+            dtype=STORAGE[s.storage],
         )
         prepared.seconds += time.perf_counter() - t0
         if reuse:
@@ -495,7 +527,10 @@ def _light_layout(
             a = _block_mean(a, m)
         nk, nj, ni = a.shape
         padded = np.empty((nk, nj + 2, ni + 2), dtype=layout.dtype)
-        padded[:, 1:-1, 1:-1] = a
+        # A transposing copy, in cache-sized tiles (see classification._slices).
+        for k0 in range(0, nk, 16):
+            tile = _slices(a, k0, min(k0 + 16, nk), dtype=a.dtype)
+            padded[k0 : k0 + 16, 1:-1, 1:-1] = as_storage(tile, layout.dtype, dim=True)
         padded[:, 0, :] = padded[:, 1, :]
         padded[:, -1, :] = padded[:, -2, :]
         padded[:, :, 0] = padded[:, :, 1]
@@ -512,6 +547,7 @@ def _block_mean(a: np.ndarray, m: int) -> np.ndarray:
     cj, ci = -(-nj // m), -(-ni // m)
     out = np.zeros((nk, cj, ci), dtype=np.float32)
     cnt = np.zeros((cj, ci), dtype=np.float32)
+    a = as_float32(np.asarray(a), signed=False) if a.dtype == np.float16 else a
     for dj in range(m):
         for di in range(m):
             part = a[:, dj::m, di::m]

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from experiments.bench import (
@@ -74,6 +75,24 @@ def test_equal_error_time_interpolates_and_extrapolates():
     assert t == pytest.approx(8.0) and how.startswith("extrapolated beyond")
     t, how = equal_error_time(curve, 2.0)
     assert t == pytest.approx(0.5) and how.startswith("extrapolated below")
+
+
+def test_mitsuba_time_uses_the_monotone_envelope_of_its_timings():
+    from experiments.bench import mitsuba_time_at
+
+    pts = [
+        {"spp": 1, "seconds": 0.3, "relmse_excess": 1.0},
+        {"spp": 4, "seconds": 0.2, "relmse_excess": 0.25},  # faster than 1 spp: noise
+        {"spp": 16, "seconds": 1.6, "relmse_excess": 0.0625},
+    ]
+    t, spp, envelope, how = mitsuba_time_at(pts, 0.5)
+    assert spp == pytest.approx(2.0) and how == "interpolated"
+    assert envelope[0] == [1.0, 0.2]  # 1 spp takes at most what 4 spp took
+    assert t == pytest.approx(0.2)
+    t, spp, _, how = mitsuba_time_at(pts, 0.125)
+    assert spp == pytest.approx(8.0) and t == pytest.approx(np.sqrt(0.2 * 1.6))
+    t, spp, _, how = mitsuba_time_at(pts, 4.0)
+    assert spp < 1 and t == pytest.approx(0.2) and how.startswith("upper bound")
 
 
 def test_pareto_front():

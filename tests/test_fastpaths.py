@@ -283,3 +283,35 @@ def test_new_settings_are_accepted():
     assert scene.ivrom.intermediate_scale == 0.25
     assert scene.ivrom.threads == 2
     assert np.isfinite(render(scene, "ivrom").image).all()
+
+
+def test_float16_encode_and_decode_are_numpys_bit_for_bit():
+    from ivrom.classification import as_float32, as_storage
+
+    rng = np.random.default_rng(2)
+    halves = np.arange(0, 0x7C00, dtype=np.uint16).view(np.float16).astype(np.float32)
+    midpoints = ((halves[:-1].astype(np.float64) + halves[1:]) / 2).astype(np.float32)
+    bits = rng.integers(0, 2**32, 10**5, dtype=np.uint64).astype(np.uint32).view(np.float32)
+    cases = [
+        halves,
+        midpoints,
+        -midpoints,
+        np.nextafter(midpoints, np.float32(0)),
+        np.nextafter(midpoints, np.float32(1e9)),
+        (rng.standard_normal(10**5) * 10.0 ** rng.uniform(-12, 4.8, 10**5)).astype(np.float32),
+        bits[np.isfinite(bits)],
+        np.array([0.0, -0.0, 2**-14, 2**-24, 2**-25, 65504, 65520, 1e30, 1e-40], np.float32),
+    ]
+    with np.errstate(over="ignore"):
+        for x in cases:
+            got = as_storage(x, np.float16, dim=True)
+            np.testing.assert_array_equal(got.view(np.uint16), x.astype(np.float16).view(np.uint16))
+    every = np.arange(2**16, dtype=np.uint32).astype(np.uint16).view(np.float16)
+    finite = np.isfinite(every)
+    ref = every[finite].astype(np.float32).view(np.uint32)
+    np.testing.assert_array_equal(as_float32(every[finite]).view(np.uint32), ref)
+    positive = every[finite & (every.view(np.uint16) < 0x8000)]
+    np.testing.assert_array_equal(
+        as_float32(positive, signed=False).view(np.uint32),
+        positive.astype(np.float32).view(np.uint32),
+    )
