@@ -291,7 +291,8 @@ def _add_calibrate_command(sub) -> None:
             "before and after next to the noise floor and the Blinn-Phong baseline, and write "
             "the calibrated scene as TOML. VIEWS: comma-separated BETA (degrees, at the "
             "scene's alpha) or ALPHA/BETA items, optionally prefixed 'beta:', e.g. "
-            "beta:0,90,180 or -90/0,-60/90."
+            "beta:0,90,180 or -90/0,-60/90 (a list that starts with a minus needs the = form, "
+            "--test-views=-90/45)."
         ),
     )
     add_scene_arguments(p)

@@ -33,7 +33,7 @@ import numpy as np
 
 from ivrom.errors import InputError
 from ivrom.exr import read_exr, read_rgb, write_exr
-from ivrom.scene import IvromSettings, ReferenceSettings, Scene
+from ivrom.scene import IvromSettings, ReferenceSettings, Scene, Transfer
 from reference.translate import integrator_dict, translate
 from reference.variant import activate, choose_variant
 
@@ -112,8 +112,10 @@ def reference_scene(scene: Scene) -> Scene:
     their defaults. ``[ivrom]`` does not change the reference, so IVROM parameter changes reuse
     references; ``[reference]`` holds the estimator settings, which the cache key hashes on their
     own (as requested, not as the scene's defaults), so a setting written into the scene and the
-    same setting passed as a flag give the same key."""
-    return scene.replace(ivrom=IvromSettings(), reference=ReferenceSettings())
+    same setting passed as a flag give the same key. ``transfer.sigma_i_ratio`` is IVROM's alone
+    (Mitsuba never reads it) and is reset too."""
+    transfer = replace(scene.transfer, sigma_i_ratio=Transfer().sigma_i_ratio)
+    return scene.replace(ivrom=IvromSettings(), reference=ReferenceSettings(), transfer=transfer)
 
 
 def pass_seed(seed: int, index: int) -> int:

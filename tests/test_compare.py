@@ -102,7 +102,7 @@ def test_second_compare_takes_the_reference_from_the_cache(cache_dir):
     scene, _ = _slab(16)
     first = compare(scene, rows=["absorption"], spp=16, passes=4, cache_dir=cache_dir)
     again = compare(
-        scene.with_overrides(["ivrom.w_indirect=0.5"]),
+        scene.with_overrides(["ivrom.w_indirect=0.5", "transfer.sigma_i_ratio=0.8"]),
         rows=["absorption"],
         spp=16,
         passes=4,
