@@ -9,7 +9,26 @@ from pathlib import Path
 
 from ivrom.errors import InputError
 
-__all__ = ["atomic_path", "write_text_atomic"]
+__all__ = ["atomic_path", "check_writable", "write_text_atomic"]
+
+
+def check_writable(path: str | Path) -> Path:
+    """Fail before any work if ``path`` cannot be written: a missing or read-only folder, or a
+    directory in its place.
+
+    Raises
+    ------
+    InputError
+    """
+    path = Path(path)
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise InputError(f"output folder {parent} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise InputError(f"output folder {parent} is not writable")
+    if path.is_dir():
+        raise InputError(f"output {path} is a directory")
+    return path
 
 
 @contextlib.contextmanager
@@ -24,15 +43,8 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     InputError
         The output folder does not exist or is not writable.
     """
-    path = Path(path)
-    parent = path.parent if str(path.parent) else Path(".")
-    if not parent.is_dir():
-        raise InputError(f"output folder {parent} does not exist")
-    if not os.access(parent, os.W_OK):
-        raise InputError(f"output folder {parent} is not writable")
-    if path.is_dir():
-        raise InputError(f"output {path} is a directory")
-    tmp = parent / f".{path.stem}.tmp-{os.getpid()}{path.suffix}"
+    path = check_writable(path)
+    tmp = path.parent / f".{path.stem}.tmp-{os.getpid()}{path.suffix}"
     try:
         yield tmp
         os.replace(tmp, path)

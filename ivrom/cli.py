@@ -6,10 +6,10 @@ import argparse
 import json
 import sys
 from collections.abc import Callable, Sequence
-from pathlib import Path
 
 import numpy as np
 
+from ivrom.atomic import check_writable
 from ivrom.errors import InputError
 
 __all__ = ["add_scene_arguments", "check_writable", "main", "scene_from_args"]
@@ -36,21 +36,6 @@ def scene_from_args(args: argparse.Namespace):
     from ivrom.scene import load_scene
 
     return load_scene(args.scene, args.overrides)
-
-
-def check_writable(path: str | Path) -> Path:
-    """Fail before any work if ``path`` cannot be written (missing or read-only folder)."""
-    import os
-
-    path = Path(path)
-    parent = path.parent if str(path.parent) else Path(".")
-    if not parent.is_dir():
-        raise InputError(f"output folder {parent} does not exist")
-    if not os.access(parent, os.W_OK):
-        raise InputError(f"output folder {parent} is not writable")
-    if path.is_dir():
-        raise InputError(f"output {path} is a directory")
-    return path
 
 
 def _cmd_scenes(args: argparse.Namespace) -> int:
