@@ -3,18 +3,21 @@
 Public API
 ----------
 load_scene(name_or_path, overrides=()) -> Scene
-render(scene, model="ivrom", *, prepared=None) -> Rendering
+render(scene, model="ivrom", *, prepared=None, fast=None) -> Rendering
 prepare(scene) -> Prepared (classification and light volumes shared across views)
+prepare_view(scene, model="ivrom", *, prepared=None) -> Prepared (a view's layout, ahead of time)
+FastPaths: the skipping a render does, each switchable to measure it
 """
 
 from ivrom.errors import InputError
-from ivrom.render import MODELS, Prepared, Rendering, prepare, render
+from ivrom.render import MODELS, FastPaths, Prepared, Rendering, prepare, prepare_view, render
 from ivrom.scene import Scene, builtin_scenes, load_scene
 
 __version__ = "0.1.0"
 
 __all__ = [
     "MODELS",
+    "FastPaths",
     "InputError",
     "Prepared",
     "Rendering",
@@ -23,5 +26,6 @@ __all__ = [
     "builtin_scenes",
     "load_scene",
     "prepare",
+    "prepare_view",
     "render",
 ]
