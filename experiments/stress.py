@@ -349,10 +349,11 @@ def _march(scene: Scene, ds: float = 0.1) -> np.ndarray:
     from scipy import ndimage
 
     from ivrom.classification import classify
+    from ivrom.presets import resolve_transfer
     from ivrom.volume import load_volume
 
     v = load_volume(scene)
-    cls = classify(v, scene.transfer)
+    cls = classify(v, resolve_transfer(scene, v))
     geometry = scene.geometry(v.shape)
     view = scene.view(geometry)
     d_v, d_l = view.d_v, scene.light_direction

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import os
 import sys
 from collections.abc import Callable, Sequence
 
@@ -29,13 +31,41 @@ def add_scene_arguments(parser: argparse.ArgumentParser, *, optional: bool = Fal
         metavar="KEY=VALUE",
         help="override a scene key in dotted TOML syntax, e.g. --set ivrom.w_direct=0",
     )
+    parser.add_argument(
+        "--volume",
+        metavar="FILE",
+        help="volume file or DICOM directory (.npy .npz .nii .nii.gz .nrrd .nhdr .raw, DICOM "
+        "folder): sets volume.source, with the file's own spacing, before any --set",
+    )
 
 
 def scene_from_args(args: argparse.Namespace):
-    """Load the scene named on the command line with its overrides."""
+    """Load the scene named on the command line with its overrides (``--volume`` first)."""
     from ivrom.scene import load_scene
 
-    return load_scene(args.scene, args.overrides)
+    if not getattr(args, "volume", None):
+        return load_scene(args.scene, args.overrides)
+    # The file replaces the scene's volume: its own spacing (not the scene's) unless --set gives
+    # one, and the scene takes the file's name.
+    path = os.path.abspath(os.path.expanduser(args.volume))
+    scene = load_scene(args.scene)
+    scene = scene.replace(
+        volume=dataclasses.replace(scene.volume, source=path, spacing=None),
+        name=os.path.basename(path.rstrip(os.sep)).split(".")[0] or scene.name,
+    )
+    return scene.with_overrides(args.overrides)
+
+
+def _cmd_presets(args: argparse.Namespace) -> int:
+    from ivrom.presets import PRESETS
+
+    for p in PRESETS.values():
+        unit = "percentile" if p.relative else "HU"
+        print(f"{p.name}: {p.about}")
+        for x, s, a in zip(p.values, p.sigma_t, p.albedo, strict=True):
+            rgb = ", ".join(f"{c:.2f}" for c in a)
+            print(f"  {unit} {x:8g}  sigma_t {s:6g} /mm  albedo ({rgb})")
+    return 0
 
 
 def _cmd_scenes(args: argparse.Namespace) -> int:
@@ -112,6 +142,9 @@ def _parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("scenes", help="list the built-in scenes")
     s.set_defaults(func=_cmd_scenes)
+
+    s = sub.add_parser("presets", help="list the transfer-function presets and their points")
+    s.set_defaults(func=_cmd_presets)
 
     s = sub.add_parser("scene", help="print a scene's full TOML (to copy and edit)")
     add_scene_arguments(s)

@@ -36,9 +36,10 @@ from ivrom.errors import InputError
 from ivrom.frames import VolumeGeometry
 from ivrom.light import LightPropagator, LightVolume, _bracket, _union, light_volume
 from ivrom.phase import cos_scattering_angle, phase_value
+from ivrom.presets import resolve_transfer
 from ivrom.scene import Scene, Transfer
 from ivrom.shearwarp import ImagePlane, factorize, sample_positions, warp
-from ivrom.volume import load_volume
+from ivrom.volume import load_volume, volume_spacing
 
 __all__ = [
     "MODELS",
@@ -178,14 +179,14 @@ def prepare(scene: Scene) -> Prepared:
     """
     t0 = time.perf_counter()
     v = load_volume(scene)
-    key = (id(v), scene.transfer, scene.volume.spacing)
+    spacing = volume_spacing(scene)
+    transfer = resolve_transfer(scene, v)
+    key = (id(v), transfer, spacing)
     hit = _PREPARED.get(key)
     if hit is not None and hit.v is v:
         return hit
     geometry = scene.geometry(v.shape)
-    prepared = Prepared(
-        v=v, transfer=scene.transfer, geometry=geometry, spacing=scene.volume.spacing
-    )
+    prepared = Prepared(v=v, transfer=transfer, geometry=geometry, spacing=spacing)
     prepared.seconds = time.perf_counter() - t0
     if len(_PREPARED) > 4:
         _PREPARED.clear()

@@ -48,13 +48,18 @@ class VolumeSpec:
     """``[volume]``: where the scalar field comes from.
 
     ``source`` is a built-in generator name or a path (resolved against ``base_dir``, the folder
-    of the scene file); ``shape`` ``[z, y, x]`` applies to generators only; ``spacing`` is
-    ``[z, y, x]`` in world units per voxel.
+    of the scene file): ``.npy``/``.npz``, NIfTI ``.nii``/``.nii.gz``, NRRD ``.nrrd``/``.nhdr``,
+    headerless ``.raw`` or a DICOM series directory (:mod:`ivrom.formats`); ``shape``
+    ``[z, y, x]`` applies to generators and ``.raw`` files only; ``spacing`` is ``[z, y, x]`` in
+    world units per voxel, ``None`` (omitted) meaning the file's own spacing, else 1
+    (:func:`ivrom.volume.volume_spacing`); ``dtype`` is a ``.raw`` file's NumPy dtype
+    (``"uint16"``, ``"<i2"``, ``"float32"``).
     """
 
     source: str = "phantom"
     shape: tuple[int, int, int] = (64, 64, 64)
-    spacing: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    spacing: tuple[float, float, float] | None = None
+    dtype: str | None = None
 
 
 @dataclass(frozen=True)
@@ -73,6 +78,9 @@ class Transfer:
         (1.0, 1.0, 1.0),
     )
     sigma_i_ratio: float = 0.5
+    #: A named preset (:mod:`ivrom.presets`, e.g. ``"ct-head"``) that replaces ``values``,
+    #: ``sigma_t`` and ``albedo``; ``None`` (omitted) uses them as given.
+    preset: str | None = None
 
 
 @dataclass(frozen=True)
@@ -247,8 +255,10 @@ class Scene:
 
     def geometry(self, shape_zyx: tuple[int, int, int] | None = None) -> VolumeGeometry:
         """Box geometry for a volume of ``shape_zyx`` (default: the generator's shape)."""
+        from ivrom.volume import volume_spacing
+
         shape = tuple(shape_zyx) if shape_zyx is not None else self.volume.shape
-        return VolumeGeometry(shape_zyx=shape, spacing_zyx=self.volume.spacing)
+        return VolumeGeometry(shape_zyx=shape, spacing_zyx=volume_spacing(self))
 
     def view(self, geometry: VolumeGeometry):
         """The camera's :class:`~ivrom.frames.View`; extent 0 means the bounding-sphere diameter."""
@@ -294,6 +304,10 @@ def _plain(v: Any) -> Any:
 
 def _file_digest(path: Path) -> str:
     h = hashlib.sha256()
+    if path.is_dir():  # a DICOM series: every file's name and bytes, in name order
+        for f in sorted(p for p in path.iterdir() if p.is_file()):
+            h.update(f.name.encode() + b"\0" + _file_digest(f).encode())
+        return h.hexdigest()
     try:
         with open(path, "rb") as f:
             for block in iter(lambda: f.read(1 << 20), b""):
@@ -328,8 +342,12 @@ def _vector(key: str, v: Any, n: int | None) -> tuple[float, ...]:
 
 def _convert(table: str, key: str, default: Any, v: Any) -> Any:
     name = f"{table}.{key}"
-    if (table, key) == ("camera", "direction"):
+    if (table, key) in (("camera", "direction"), ("volume", "spacing")):
         return _vector(name, v, 3)
+    if (table, key) in (("volume", "dtype"), ("transfer", "preset")):
+        if not isinstance(v, str):
+            raise InputError(f"scene: {name} must be a string, got {v!r}")
+        return v or None
     if (table, key) == ("transfer", "albedo"):
         if not isinstance(v, list | tuple):
             raise InputError(f"scene: {name} must be a list of [r, g, b] triples")
@@ -379,7 +397,7 @@ def _validate(s: Scene) -> None:
     v = s.volume
     if any(n <= 0 for n in v.shape):
         raise InputError(f"scene: volume.shape must be positive, got {list(v.shape)}")
-    if any(d <= 0 for d in v.spacing):
+    if v.spacing is not None and any(d <= 0 for d in v.spacing):
         raise InputError(f"scene: volume.spacing must be positive, got {list(v.spacing)}")
     t = s.transfer
     n = len(t.values)
@@ -399,6 +417,13 @@ def _validate(s: Scene) -> None:
         raise InputError("scene: transfer.albedo must lie in [0, 1]")
     if t.sigma_i_ratio < 0:
         raise InputError("scene: transfer.sigma_i_ratio must be non-negative")
+    if t.preset is not None:
+        from ivrom.presets import PRESETS
+
+        if t.preset not in PRESETS:
+            raise InputError(
+                f"scene: transfer.preset must be one of {', '.join(PRESETS)}, got {t.preset!r}"
+            )
     if np.linalg.norm(s.light.direction) == 0:
         raise InputError("scene: light.direction must not be zero")
     if any(x < 0 for x in s.light.irradiance):

@@ -14,7 +14,7 @@ import numpy as np
 
 from ivrom.errors import InputError
 
-__all__ = ["GENERATORS", "hollow", "load_volume", "shepp_logan_3d", "slab"]
+__all__ = ["GENERATORS", "hollow", "load_volume", "shepp_logan_3d", "slab", "volume_spacing"]
 
 # Kak & Slaney's 3-D Shepp–Logan head, with Toft's higher-contrast intensities ("modified"):
 # (A, a, b, c, x0, y0, z0, phi_deg) per ellipsoid, in the phantom's [-1, 1]^3 box, rotated by
@@ -177,19 +177,34 @@ def _check(v: np.ndarray, where: str) -> np.ndarray:
     return v
 
 
-def _read_file(path: Path) -> np.ndarray:
+def _read_file(
+    path: Path, dtype: str = "", shape: tuple[int, int, int] = (0, 0, 0)
+) -> tuple[np.ndarray, tuple[float, float, float] | None]:
+    """The file's array ``[z, y, x]`` (checked, float32) and its spacing (``None``: not given)."""
+    from ivrom import formats
+
     where = f"volume file {path}"
-    if path.is_dir():
-        raise InputError(f"{where}: is a directory, expected a file")
     if not path.exists():
         raise InputError(f"{where}: no such file")
+    if path.is_dir():
+        data, spacing = formats.read_dicom_series(path)
+        return _check(np.asarray(data), f"DICOM directory {path}"), spacing
+    name = path.name.lower()
     suffix = path.suffix.lower()
+    spacing = None
     try:
-        if suffix == ".npy":
+        if name.endswith((".nii", ".nii.gz")):
+            data, spacing = formats.read_nifti(path)
+        elif suffix in (".nrrd", ".nhdr"):
+            data, spacing = formats.read_nrrd(path)
+        elif suffix == ".raw":
+            data, spacing = formats.read_raw(path, dtype, shape)
+        elif suffix == ".npy":
             with open(path, "rb") as f:
                 if f.read(6) != b"\x93NUMPY":
                     raise InputError(f"{where}: unreadable: not a NumPy .npy file")
-            data = np.load(path, allow_pickle=False)
+            # Memory-mapped; classification still makes its float32 tables in memory.
+            data = np.load(path, allow_pickle=False, mmap_mode="r")
         elif suffix == ".npz":
             with np.load(path, allow_pickle=False) as z:
                 keys = list(z.keys())
@@ -211,24 +226,24 @@ def _read_file(path: Path) -> np.ndarray:
         raise InputError(f"{where}: unreadable: {getattr(e, 'strerror', None) or e}") from None
     except Exception as e:  # zipfile.BadZipFile and friends: still the file's fault
         raise InputError(f"{where}: unreadable: {e}") from None
-    return _check(np.asarray(data), where)
+    return _check(np.asarray(data), where), spacing
 
 
 @lru_cache(maxsize=8)
-def _cached(source: str, shape: tuple[int, int, int], stamp: tuple[float, int]) -> np.ndarray:
+def _cached(
+    source: str, shape: tuple[int, int, int], stamp: tuple[float, int], dtype: str = ""
+) -> tuple[np.ndarray, tuple[float, float, float] | None]:
+    spacing = None
     if source in GENERATORS:
         v = GENERATORS[source](shape)
     else:
-        v = _read_file(Path(source))
-    v.setflags(write=False)
-    return v
+        v, spacing = _read_file(Path(source), dtype, shape)
+    if v.flags.writeable:
+        v.setflags(write=False)
+    return v, spacing
 
 
-def load_volume(scene) -> np.ndarray:
-    """The scene's scalar volume, read-only, shape ``[z, y, x]``, float32.
-
-    Generated or read once and cached (a file is re-read when its size or mtime change).
-    """
+def _loaded(scene) -> tuple[np.ndarray, tuple[float, float, float] | None]:
     path = scene.volume_path()
     if path is None:
         return _cached(scene.volume.source, tuple(scene.volume.shape), (0.0, 0))
@@ -237,4 +252,26 @@ def load_volume(scene) -> np.ndarray:
         stamp = (st.st_mtime, st.st_size)
     except OSError:
         stamp = (0.0, -1)
-    return _cached(str(path), (0, 0, 0), stamp)
+    raw = path.suffix.lower() == ".raw"
+    shape = tuple(scene.volume.shape) if raw else (0, 0, 0)
+    return _cached(str(path), shape, stamp, (scene.volume.dtype or "") if raw else "")
+
+
+def load_volume(scene) -> np.ndarray:
+    """The scene's scalar volume, read-only, shape ``[z, y, x]``, float32.
+
+    Generated or read once and cached (a file is re-read when its size or mtime change).
+    """
+    return _loaded(scene)[0]
+
+
+def volume_spacing(scene) -> tuple[float, float, float]:
+    """The voxel spacing ``[z, y, x]``: the scene's ``volume.spacing`` if set, else the file's
+    (NIfTI pixdim, NRRD space directions/spacings, DICOM PixelSpacing and slice positions),
+    else 1 per axis. The one place spacing is resolved."""
+    if scene.volume.spacing is not None:
+        return tuple(scene.volume.spacing)
+    if scene.volume_path() is None:
+        return (1.0, 1.0, 1.0)
+    spacing = _loaded(scene)[1]
+    return tuple(spacing) if spacing is not None else (1.0, 1.0, 1.0)

@@ -37,6 +37,7 @@ from scipy.ndimage import maximum_filter
 from ivrom.classification import classify
 from ivrom.errors import InputError
 from ivrom.frames import VolumeGeometry, mitsuba_transforms
+from ivrom.presets import resolve_transfer
 from ivrom.scene import Scene
 from ivrom.volume import load_volume
 
@@ -435,7 +436,7 @@ def translate(
     """
     mi = _ensure_variant()
     v = load_volume(scene) if volume is None else volume
-    cls = classify(v, scene.transfer)
+    cls = classify(v, resolve_transfer(scene, v))
     geometry = scene.geometry(v.shape)
     view = scene.view(geometry)
     frames = mitsuba_transforms(view, geometry)
