@@ -16,8 +16,9 @@ from pathlib import Path
 from typing import Any
 
 from ivrom.atomic import atomic_path
+from ivrom.cli import add_scene_arguments, scene_from_args
 from ivrom.errors import InputError
-from ivrom.scene import Scene, load_scene
+from ivrom.scene import Scene
 from reference.cache import ReferenceCache, reference_cached
 from reference.estimators import MIN_PASSES, write_reference_exr
 from reference.variant import VARIANTS
@@ -81,15 +82,7 @@ def add_reference_commands(subparsers: Any) -> None:
             "standard error over passes with distinct seeds, into one float32 EXR."
         ),
     )
-    p.add_argument("scene", help="built-in scene name or scene .toml")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a scene key, e.g. --set camera.width=64 (repeatable)",
-    )
+    add_scene_arguments(p)
     p.add_argument(
         "--spp", type=int, default=None, help="samples per pixel in total (default: reference.spp)"
     )
@@ -175,7 +168,7 @@ def add_reference_commands(subparsers: Any) -> None:
 def run_reference(args: argparse.Namespace) -> int:
     """Handler of ``ivrom reference``."""
     t0 = time.perf_counter()
-    scene = load_scene(args.scene, args.overrides)
+    scene = scene_from_args(args)
     output = args.output if args.output is not None else Path(f"{scene.name}-reference.exr")
     flags = resolve_reference_flags(args, scene)
     result, key = reference_cached(
