@@ -13,6 +13,7 @@ from scipy import ndimage
 
 from ivrom.classification import classify
 from ivrom.phase import cos_scattering_angle, phase_value
+from ivrom.presets import resolve_transfer
 from ivrom.volume import load_volume
 
 
@@ -27,7 +28,7 @@ def _lookup(grid: np.ndarray, geometry, pts: np.ndarray) -> np.ndarray:
 def single_scattering(scene, *, ds: float = 0.2, ds_light: float = 0.4) -> np.ndarray:
     """Single-scattering image (H, W, 3) of the scene by brute-force marching (world units)."""
     v = load_volume(scene)
-    cls = classify(v, scene.transfer)
+    cls = classify(v, resolve_transfer(scene, v))
     geometry = scene.geometry(v.shape)
     view = scene.view(geometry)
     d_v, d_l = view.d_v, scene.light_direction
