@@ -48,7 +48,7 @@ from experiments.compare import medium_mask
 from experiments.metrics import flip_hdr, noise_floor, relmse
 from ivrom import prepare, render
 from ivrom.errors import InputError
-from ivrom.scene import Scene, Transfer
+from ivrom.scene import Scene
 
 __all__ = [
     "OBJECTIVES",
@@ -545,13 +545,6 @@ def _with_values(scene: Scene, values: dict[str, Any]) -> Scene:
     return scene.replace(**{t: replace(getattr(scene, t), **kv) for t, kv in tables.items()})
 
 
-def _reference_scene(scene: Scene) -> Scene:
-    """The scene whose reference is fetched. ``transfer.sigma_i_ratio`` is IVROM's alone (Mitsuba
-    never reads it) but the cache key hashes the whole transfer table, so it is set to the
-    default: every value tried, and the written TOML, then share one reference per view."""
-    return scene.replace(transfer=replace(scene.transfer, sigma_i_ratio=Transfer().sigma_i_ratio))
-
-
 def _load_views(
     scene: Scene,
     views: Sequence[View],
@@ -572,7 +565,7 @@ def _load_views(
     for view in views:
         vs = view.apply(scene)
         ref, key = reference_cached(
-            _reference_scene(vs),
+            vs,
             cache_dir=cache_dir,
             use_cache=use_cache,
             variant=variant,
