@@ -68,6 +68,7 @@ class BenchConfig:
     paper_views: int
     paper_storage: str
     paper_float32: bool
+    paper_engines: int
     tve_shape: tuple[int, int, int]
     tve_px: int
     tve_reference_spp: int
@@ -109,6 +110,7 @@ PRESETS: dict[str, BenchConfig] = {
         paper_views=12,
         paper_storage="float16",
         paper_float32=True,
+        paper_engines=2,
         tve_shape=(94, 128, 128),
         tve_px=128,
         tve_reference_spp=8192,
@@ -134,6 +136,7 @@ PRESETS: dict[str, BenchConfig] = {
         paper_views=12,
         paper_storage="float16",
         paper_float32=False,
+        paper_engines=1,
         tve_shape=(48, 64, 64),
         tve_px=64,
         tve_reference_spp=2048,
@@ -159,6 +162,7 @@ PRESETS: dict[str, BenchConfig] = {
         paper_views=2,
         paper_storage="float16",
         paper_float32=False,
+        paper_engines=1,
         tve_shape=(12, 16, 16),
         tve_px=16,
         tve_reference_spp=64,
@@ -307,6 +311,7 @@ def _paper_child(params: dict[str, Any]) -> dict[str, Any]:
 
     shape, px, storage = params["shape"], params["px"], params["storage"]
     base = _phantom(shape, px, f"ivrom.storage='{storage}'", "camera.alpha_deg=-90")
+    warmup_s = _warm_up(storage)
     t0 = time.perf_counter()
     load_volume(base)
     volume_s = time.perf_counter() - t0
@@ -346,8 +351,14 @@ def _paper_child(params: dict[str, Any]) -> dict[str, Any]:
         "volume_s": volume_s,
         "preprocess_s": preprocess_s,
         "preprocess_note": (
-            "classification into each principal axis' layout, gradients and light volumes "
-            "(prepare_view for every view); the phantom's generation is volume_s"
+            "per principal axis: the fused engine's layout of the volume (and its occupancy), "
+            "the gradient peak and light volumes (prepare_view for every view); the phantom's "
+            "generation is volume_s"
+        ),
+        "engine": base.ivrom.engine,
+        "warmup_s": warmup_s,
+        "warmup_note": (
+            "compiled loops loaded (or compiled) on a tiny volume first, so no frame pays for it"
         ),
         "principal_axes": sorted(int(a) for a in axes),
         "frame_s": frame_s,
@@ -369,6 +380,59 @@ def _paper_child(params: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def _warm_up(storage: str) -> float:
+    """Load (or compile) the fused engine's loops on a tiny volume: every paper model, views
+    along both of the paper's principal axes (interleaved light and light volume)."""
+    t0 = time.perf_counter()
+    tiny = _phantom((12, 16, 16), 16, f"ivrom.storage='{storage}'", "camera.alpha_deg=-90")
+    prepared = prepare(tiny)
+    for beta in (0.0, 90.0):
+        scene = tiny.with_overrides([f"camera.beta_deg={beta}"])
+        for model in PAPER_MODELS:
+            render(scene, model, prepared=prepared)
+    return time.perf_counter() - t0
+
+
+def _engines_child(params: dict[str, Any]) -> dict[str, Any]:
+    """The two engines side by side on the paper workload's volume: per-axis preparation and
+    frames of one view along each of its principal axes (β = 0°: y, β = 90°: x), alternated."""
+    shape, px, storage = params["shape"], params["px"], params["storage"]
+    base = _phantom(shape, px, f"ivrom.storage='{storage}'", "camera.alpha_deg=-90")
+    _warm_up(storage)
+    out: dict[str, Any] = {"repeats": params["repeats"], "views_beta_deg": [0.0, 90.0]}
+    prepared = {e: prepare(base) for e in ("numpy", "fused")}
+    scenes = {
+        (e, beta): base.with_overrides([f"ivrom.engine={e}", f"camera.beta_deg={beta}"])
+        for e in ("numpy", "fused")
+        for beta in (0.0, 90.0)
+    }
+    prep = {e: 0.0 for e in ("numpy", "fused")}
+    for (e, _beta), scene in scenes.items():
+        t0 = time.perf_counter()
+        for model in PAPER_MODELS:
+            prepare_view(scene, model, prepared=prepared[e])
+        prep[e] += time.perf_counter() - t0
+    frames: dict[str, dict[str, list[float]]] = {
+        e: {m: [] for m in PAPER_MODELS} for e in ("numpy", "fused")
+    }
+    for _ in range(params["repeats"]):
+        for e in ("numpy", "fused"):
+            for beta in (0.0, 90.0):
+                for model in PAPER_MODELS:
+                    r = render(scenes[(e, beta)], model, prepared=prepared[e])
+                    frames[e][model].append(r.render_s)
+    out["preprocess_s"] = prep
+    out["frame_s_median"] = {
+        e: {m: statistics.median(ts) for m, ts in fm.items()} for e, fm in frames.items()
+    }
+    out["speedup_fused_over_numpy"] = {
+        m: out["frame_s_median"]["numpy"][m] / out["frame_s_median"]["fused"][m]
+        for m in PAPER_MODELS
+    }
+    out["preprocess_speedup"] = prep["numpy"] / prep["fused"] if prep["fused"] > 0 else None
+    return out
+
+
 def _run_child(kind: str, params: dict[str, Any], timeout: float = 3600) -> dict[str, Any]:
     """Run ``python -m experiments.bench --child KIND PARAMS`` and parse its JSON line."""
     cmd = [sys.executable, "-m", "experiments.bench", "--child", kind, json.dumps(params)]
@@ -387,6 +451,8 @@ def paper_workload(cfg: BenchConfig) -> dict[str, Any]:
         "storage": cfg.paper_storage,
     }
     out = _run_child("paper", params)
+    if cfg.paper_engines:
+        out["engines"] = _run_child("engines", {**params, "repeats": cfg.paper_engines})
     out["seed_table_1"] = SEED_TABLE_1
     out["targets"] = {
         "ivrom_frame_s": 0.5,
@@ -971,7 +1037,8 @@ def summary_lines(data: dict[str, Any]) -> list[str]:
 
 def _child_main(kind: str, params_json: str) -> int:
     params = json.loads(params_json)
-    result = {"paper": _paper_child, "speed": _speed_child}[kind](params)
+    children = {"paper": _paper_child, "speed": _speed_child, "engines": _engines_child}
+    result = children[kind](params)
     print(json.dumps(result))
     return 0
 

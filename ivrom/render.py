@@ -15,6 +15,7 @@ and comparable with Mitsuba's.
 
 from __future__ import annotations
 
+import sys
 import time
 from dataclasses import dataclass, field
 
@@ -23,6 +24,7 @@ import numpy as np
 from ivrom.classification import (
     STORAGE,
     AxisLayout,
+    TransferTable,
     _slices,
     add_gradients,
     as_float32,
@@ -30,10 +32,20 @@ from ivrom.classification import (
     build_layout,
     coarsen_layout,
     slice_shading,
+    transfer_table,
 )
 from ivrom.compositing import SlabModel, composite, resolve_threads
 from ivrom.errors import InputError
 from ivrom.frames import VolumeGeometry
+from ivrom.fused import (
+    AxisVolume,
+    FusedSlabs,
+    _Buffers,
+    axis_volume,
+    composite_fused,
+    gradient_peak,
+    light_volume_fused,
+)
 from ivrom.light import LightPropagator, LightVolume, _bracket, _union, light_volume
 from ivrom.phase import cos_scattering_angle, phase_value
 from ivrom.presets import resolve_transfer
@@ -94,6 +106,8 @@ class Prepared:
         (on first use) gradients, laid out for views along that principal axis.
     light_volumes : dict
         Light volumes by light direction and settings: they do not depend on the view.
+    volumes : dict
+        :class:`~ivrom.fused.AxisVolume` by axis: the fused engine's per-axis layout.
     seconds : float
         Wall time spent preparing so far.
     """
@@ -104,8 +118,37 @@ class Prepared:
     spacing: tuple[float, float, float]
     layouts: dict = field(default_factory=dict)
     light_volumes: dict = field(default_factory=dict)
+    volumes: dict = field(default_factory=dict)
     seconds: float = 0.0
     _v_range: tuple[float, float] | None = None
+    _table: TransferTable | None = None
+    _grad_peak: float | None = None
+
+    @property
+    def table(self) -> TransferTable:
+        """The transfer function as per-bin linear pieces (built once)."""
+        if self._table is None:
+            self._table = transfer_table(self.transfer)
+        return self._table
+
+    def axis_volume(self, axis: int, *, gradients: bool = False) -> AxisVolume:
+        """The fused engine's layout for views along world ``axis`` (built once); with
+        ``gradients``, also the volume's ``max |∇v|`` that scales ``w_D``."""
+        t0 = time.perf_counter()
+        out = self.volumes.get(axis)
+        if out is None:
+            out = self.volumes[axis] = axis_volume(self.v, self.table, self.spacing, axis)
+        if gradients and self._grad_peak is None:
+            self._grad_peak = gradient_peak(self.v, self.spacing)
+        self.seconds += time.perf_counter() - t0
+        return out
+
+    @property
+    def grad_peak(self) -> float:
+        """``max |∇v|`` (value units per world unit)."""
+        if self._grad_peak is None:
+            self._grad_peak = gradient_peak(self.v, self.spacing)
+        return self._grad_peak
 
     def layout(
         self,
@@ -255,6 +298,22 @@ def render(
     lit, shaded, want_indirect, want_direct, light_mode = _needs(scene, model, fast, geometry)
     fac = factorize(geometry, d_v)
     m = round(1.0 / settings.intermediate_scale)
+    if _fused(scene):
+        inter, plane = _render_fused(
+            scene,
+            prepared,
+            fac,
+            fast,
+            progress,
+            lit,
+            shaded,
+            want_indirect,
+            want_direct,
+            light_mode,
+        )
+        return _finish(
+            scene, model, prepared, inter, plane, fac, view, 1, light_mode, t0, pre_before
+        )
     layout = prepared.layout(
         fac.axis, settings.storage, m, gradients=shaded, threads=settings.threads
     )
@@ -323,8 +382,13 @@ def render(
         direct=want_direct,
         progress=progress,
     )
-    img = warp(inter[:6], plane, fac, geometry, view, scale=m)
+    return _finish(scene, model, prepared, inter, plane, fac, view, m, light_mode, t0, pre_before)
 
+
+def _finish(scene, model, prepared, inter, plane, fac, view, m, light_mode, t0, pre_before):
+    """Warp the intermediate image and scale it by ``L_g = E p(θ)`` (DESIGN.md §2)."""
+    d_v, d_l = view.d_v, scene.light_direction
+    img = warp(inter[:6], plane, fac, prepared.geometry, view, scale=m)
     l_g = np.asarray(scene.light.irradiance, dtype=np.float32) * np.float32(
         phase_value(scene.phase.type, scene.phase.g, cos_scattering_angle(d_l, d_v))
     )
@@ -340,6 +404,80 @@ def render(
         preprocess_s=prepared.seconds,
         render_s=render_s,
     )
+
+
+def _fused(scene: Scene) -> bool:
+    """Whether the fused engine renders this scene (it composites at full resolution only)."""
+    return scene.ivrom.engine == "fused" and scene.ivrom.intermediate_scale == 1.0
+
+
+def _render_fused(
+    scene, prepared, fac, fast, progress, lit, shaded, want_indirect, want_direct, light_mode
+):
+    """The fused engine's intermediate image (:func:`ivrom.fused.composite_fused`)."""
+    settings = scene.ivrom
+    geometry = prepared.geometry
+    d_v, d_l = scene.view_direction, scene.light_direction
+    vol = prepared.axis_volume(fac.axis, gradients=shaded)
+    nk, nj, ni = vol.shape
+    kappa, h = sample_positions(nk, settings.sample_spacing)
+    buffers = light_plane = lv_layout = None
+    from_behind = False
+    if light_mode == "volume":
+        lv_layout = _light_layout(prepared, scene, fac.axis, 1, fast, lit, want_indirect)
+    elif light_mode == "interleaved":
+        l_vox = fac.direction_in(geometry, d_l)
+        from_behind = bool(l_vox[2] < 0)
+        shear_l = (float(l_vox[1] / l_vox[2]), float(l_vox[0] / l_vox[2]))
+        light_plane = ImagePlane.covering(shear_l, nj, ni, kappa)
+        ds_l = geometry.spacing_xyz[fac.axis] / abs(d_l[fac.axis]) * h
+        buffers = _Buffers(
+            light_plane, ds_l, scene.transfer.sigma_i_ratio, want_indirect, settings.indirect_post
+        )
+    shading = None
+    if shaded and want_direct:
+        peak = prepared.grad_peak
+        c = settings.w_direct / peak if peak > 0 else 0.0
+        shading = (c, -d_l, -d_v, settings.specular_exponent)
+    w_i = None
+    if want_indirect:
+        lo, top = prepared.value_range()
+        span = top - lo
+        w_i = (lo, settings.w_indirect / span if span > 0 else 0.0)
+    slabs = FusedSlabs(
+        flip=fac.flip,
+        direct=want_direct,
+        shading=shading,
+        indirect=w_i,
+        light=lv_layout,
+        lit=lit,
+        empty_space=fast.empty_space,
+    )
+    plane = ImagePlane.covering(fac.shear, nj, ni, kappa)
+    rho = abs(d_v[fac.axis]) / abs(d_l[fac.axis]) if light_mode == "interleaved" else 0.0
+    slab = SlabModel(
+        ds_v=fac.ds_world * h,
+        rho=rho,
+        shadow=settings.shadow if lit else "none",
+        sigma_i_ratio=scene.transfer.sigma_i_ratio,
+        from_behind=from_behind,
+        early_termination=settings.early_termination,
+    )
+    if progress is None:
+        progress = sys.stderr.isatty() and kappa.size * plane.size[0] * plane.size[1] > 4e7
+    inter = composite_fused(
+        vol,
+        prepared.table,
+        slabs,
+        kappa,
+        plane,
+        slab,
+        buffers,
+        light_plane,
+        threads=resolve_threads(settings.threads),
+        progress=progress,
+    )
+    return inter, plane
 
 
 def _needs(scene: Scene, model: str, fast: FastPaths, geometry: VolumeGeometry) -> tuple:
@@ -373,7 +511,10 @@ def prepare_view(
     lit, shaded, want_indirect, _, light_mode = _needs(scene, model, fast, geometry)
     axis = factorize(geometry, scene.view_direction).axis
     m = round(1.0 / settings.intermediate_scale)
-    prepared.layout(axis, settings.storage, m, gradients=shaded, threads=settings.threads)
+    if _fused(scene):
+        prepared.axis_volume(axis, gradients=shaded)
+    else:
+        prepared.layout(axis, settings.storage, m, gradients=shaded, threads=settings.threads)
     if light_mode == "volume":
         _light_layout(prepared, scene, axis, m, fast, lit, want_indirect)
     return prepared
@@ -472,16 +613,28 @@ def _light_volume(
 ) -> LightVolume:
     """The light volume for this light and these settings, swept once and reused across views."""
     s = scene.ivrom
-    key = (
-        tuple(np.round(scene.light_direction, 12)),
-        scene.transfer.sigma_i_ratio,
-        s.sample_spacing,
-        s.shadow,
-        s.indirect_post,
-        indirect,
-        s.storage,
-    )
+    key = _light_key(scene, indirect)
     lv = prepared.light_volumes.get(key) if reuse else None
+    if lv is None and _fused(scene):
+        fac_l = factorize(prepared.geometry, scene.light_direction)
+        vol = prepared.axis_volume(fac_l.axis)
+        t0 = time.perf_counter()
+        lv = light_volume_fused(
+            vol,
+            prepared.table,
+            prepared.geometry,
+            scene.light_direction,
+            sigma_i_ratio=scene.transfer.sigma_i_ratio,
+            sample_spacing=s.sample_spacing,
+            shadow=s.shadow,
+            indirect=indirect,
+            indirect_post=s.indirect_post,
+            dtype=STORAGE[s.storage],
+            threads=resolve_threads(s.threads),
+        )
+        prepared.seconds += time.perf_counter() - t0
+        if reuse:
+            prepared.light_volumes[key] = lv
     if lv is None:
         fac_l = factorize(prepared.geometry, scene.light_direction)
         layout = prepared.layout(fac_l.axis, s.storage)
@@ -504,22 +657,41 @@ def _light_volume(
     return lv
 
 
+def _light_key(scene: Scene, indirect: bool) -> tuple:
+    """What a light volume depends on: the light and the settings of its sweep."""
+    s = scene.ivrom
+    return (
+        tuple(np.round(scene.light_direction, 12)),
+        scene.transfer.sigma_i_ratio,
+        s.sample_spacing,
+        s.shadow,
+        s.indirect_post,
+        indirect,
+        s.storage,
+        _fused(scene),
+    )
+
+
 def _light_layout(
     prepared: Prepared, scene: Scene, axis: int, m: int, fast: FastPaths, lit: bool, indirect
 ) -> dict:
     """The light volume's channels laid out like the view's :class:`AxisLayout` (padded, edge
-    values repeated into the pad, block means at ``1/m`` resolution)."""
+    values repeated into the pad, block means at ``1/m`` resolution).
+
+    Once laid out, the sweep's own arrays are dropped (they are as large as the layout): a view
+    along another axis sweeps the light again, which costs about one frame."""
     s = scene.ivrom
-    lv = _light_volume(prepared, scene, lit=lit, indirect=indirect, reuse=fast.reuse_light_volume)
-    key = ("layout", id(lv), axis, s.storage, m)
-    hit = prepared.light_volumes.get(key)
-    if hit is not None and hit["source"] is lv:
+    lkey = _light_key(scene, indirect)
+    key = ("layout", lkey, axis, m)
+    hit = prepared.light_volumes.get(key) if fast.reuse_light_volume else None
+    if hit is not None:
         return hit
+    lv = _light_volume(prepared, scene, lit=lit, indirect=indirect, reuse=fast.reuse_light_volume)
     t0 = time.perf_counter()
-    layout = prepared.layout(axis, s.storage, m)
-    world_axes = layout.world_axes
+    world_axes = (axis, *[w for w in (2, 1, 0) if w != axis])
+    dtype = STORAGE[s.storage]
     perm = tuple(2 - w for w in world_axes)
-    out = {"source": lv}
+    out = {}
     for name, arr in (("direct", lv.direct), ("indirect", lv.indirect)):
         if arr is None:
             continue
@@ -527,11 +699,11 @@ def _light_layout(
         if m != 1:
             a = _block_mean(a, m)
         nk, nj, ni = a.shape
-        padded = np.empty((nk, nj + 2, ni + 2), dtype=layout.dtype)
+        padded = np.empty((nk, nj + 2, ni + 2), dtype=dtype)
         # A transposing copy, in cache-sized tiles (see classification._slices).
         for k0 in range(0, nk, 16):
             tile = _slices(a, k0, min(k0 + 16, nk), dtype=a.dtype)
-            padded[k0 : k0 + 16, 1:-1, 1:-1] = as_storage(tile, layout.dtype, dim=True)
+            padded[k0 : k0 + 16, 1:-1, 1:-1] = as_storage(tile, dtype, dim=True)
         padded[:, 0, :] = padded[:, 1, :]
         padded[:, -1, :] = padded[:, -2, :]
         padded[:, :, 0] = padded[:, :, 1]
@@ -540,6 +712,7 @@ def _light_layout(
     prepared.seconds += time.perf_counter() - t0
     if fast.reuse_light_volume:
         prepared.light_volumes[key] = out
+        prepared.light_volumes.pop(lkey, None)
     return out
 
 

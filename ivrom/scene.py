@@ -145,6 +145,11 @@ class IvromSettings:
     threads : int
         Worker threads over row bands of the intermediate image; 0 = ``os.cpu_count()`` (capped
         at 8). The image does not depend on it.
+    engine : str
+        ``fused``: compiled per-slab loops that classify, shade and composite in one pass
+        (:mod:`ivrom.fused`); ``numpy``: whole-window array passes over classified layouts
+        (:mod:`ivrom.compositing`). The same image to float32 rounding; ``intermediate_scale``
+        below 1 always uses ``numpy``.
     """
 
     w_direct: float = 1.0
@@ -158,6 +163,7 @@ class IvromSettings:
     storage: str = "float32"
     intermediate_scale: float = 1.0
     threads: int = 0
+    engine: str = "fused"
 
 
 @dataclass(frozen=True)
@@ -293,6 +299,7 @@ _CHOICES = {
     ("ivrom", "light_mode"): ("auto", "interleaved", "volume"),
     ("ivrom", "shadow"): ("exact", "paper"),
     ("ivrom", "storage"): ("float32", "float16"),
+    ("ivrom", "engine"): ("fused", "numpy"),
 }
 
 
