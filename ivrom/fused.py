@@ -38,6 +38,7 @@ __all__ = [
     "composite_fused",
     "gradient_peak",
     "light_volume_fused",
+    "pad_layout",
     "set_threads",
 ]
 
@@ -88,8 +89,11 @@ def _f16_bits(x):
     h = np.int64(a) + 0x0FFF + ((np.int64(a) >> 13) & 1)
     hi = (h >> 13) - (112 << 10)
     hi = min(max(hi, 0), 0x7C00)
-    if (0 < hi < 0x0400) or (mag > 0 and hi == 0):
-        hi = np.int64(np.rint(mag * np.float32(2.0**24)))
+    # Below 2^-14: the subnormal m · 2^-24, m = round-half-even(x · 2^24); a select, not a
+    # branch, so the loops around it vectorize.
+    sub = np.int64(np.rint(mag * np.float32(2.0**24)))
+    tiny = (0 < hi < 0x0400) or (mag > 0 and hi == 0)
+    hi = sub if tiny else hi
     return np.uint16(hi) | np.uint16(sign)
 
 
@@ -839,6 +843,39 @@ def _grad_peak_sq(v, inv_h):
                 m = max(m, gx * gx + gy * gy + gz * gz)
         best[z] = m
     return best.max()
+
+
+@njit(parallel=True, cache=True, error_model="numpy")
+def _pad_copy(src, dst):
+    """``dst[k, 1 + j, 1 + i] = src[k, j, i]`` for a strided ``src``, edge values repeated into
+    the one-voxel pad of ``dst`` (nk, nj + 2, ni + 2). Tiles of 32 × 32 in ``(k, i)``, so that
+    whichever of the two is ``src``'s contiguous axis, reads and writes stay in cache lines."""
+    nk, nj, ni = src.shape
+    for j in prange(nj):
+        for k0 in range(0, nk, 32):
+            for i0 in range(0, ni, 32):
+                for i in range(i0, min(i0 + 32, ni)):
+                    for k in range(k0, min(k0 + 32, nk)):
+                        dst[k, j + 1, i + 1] = src[k, j, i]
+    for k in prange(nk):
+        for i in range(1, ni + 1):
+            dst[k, 0, i] = dst[k, 1, i]
+            dst[k, nj + 1, i] = dst[k, nj, i]
+        for j in range(nj + 2):
+            dst[k, j, 0] = dst[k, j, 1]
+            dst[k, j, ni + 1] = dst[k, j, ni]
+
+
+def pad_layout(a: np.ndarray) -> np.ndarray:
+    """A ``[k, j, i]`` view (any strides; float32 or float16) as a C-contiguous array padded by
+    one edge voxel on every side of ``j`` and ``i``: a light volume in a view's layout."""
+    nk, nj, ni = a.shape
+    f16 = a.dtype == np.float16
+    src = a.view(np.uint16) if f16 else a
+    dst = np.empty((nk, nj + 2, ni + 2), dtype=src.dtype)
+    with _LOCK:
+        _pad_copy(src, dst)
+    return dst.view(np.float16) if f16 else dst
 
 
 @njit(parallel=True, cache=True, error_model="numpy")

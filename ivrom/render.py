@@ -25,7 +25,6 @@ from ivrom.classification import (
     STORAGE,
     AxisLayout,
     TransferTable,
-    _slices,
     add_gradients,
     as_float32,
     as_storage,
@@ -45,6 +44,7 @@ from ivrom.fused import (
     composite_fused,
     gradient_peak,
     light_volume_fused,
+    pad_layout,
 )
 from ivrom.light import LightPropagator, LightVolume, _bracket, _union, light_volume
 from ivrom.phase import cos_scattering_angle, phase_value
@@ -698,16 +698,9 @@ def _light_layout(
         a = np.transpose(arr, perm)
         if m != 1:
             a = _block_mean(a, m)
-        nk, nj, ni = a.shape
-        padded = np.empty((nk, nj + 2, ni + 2), dtype=dtype)
-        # A transposing copy, in cache-sized tiles (see classification._slices).
-        for k0 in range(0, nk, 16):
-            tile = _slices(a, k0, min(k0 + 16, nk), dtype=a.dtype)
-            padded[k0 : k0 + 16, 1:-1, 1:-1] = as_storage(tile, dtype, dim=True)
-        padded[:, 0, :] = padded[:, 1, :]
-        padded[:, -1, :] = padded[:, -2, :]
-        padded[:, :, 0] = padded[:, :, 1]
-        padded[:, :, -1] = padded[:, :, -2]
+        if a.dtype != dtype:
+            a = as_storage(np.ascontiguousarray(a, dtype=np.float32), dtype, dim=True)
+        padded = pad_layout(a)
         out[name] = padded
     prepared.seconds += time.perf_counter() - t0
     if fast.reuse_light_volume:
