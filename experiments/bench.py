@@ -216,6 +216,7 @@ def machine_info() -> dict[str, Any]:
 
 def versions() -> dict[str, Any]:
     """Package versions and the git commit of this tree (``dirty`` if it has changes)."""
+    import numba
     import scipy
 
     from ivrom import __version__
@@ -223,6 +224,7 @@ def versions() -> dict[str, Any]:
     out: dict[str, Any] = {
         "ivrom": __version__,
         "numpy": np.__version__,
+        "numba": numba.__version__,
         "scipy": scipy.__version__,
     }
     try:
