@@ -448,32 +448,15 @@ def _composite_slab(
                 j = j_base + r
                 jc = min(max(j, 0), nj - 1)
                 j_in = 0 <= j < nj
-                fk, fj = _load_rows(vr, va, swap, a0, jc, c_lo, ncols + 2, shaded)
-                _fill_row(
-                    S,
-                    r,
-                    wk,
-                    True,
-                    vr,
-                    c_lo,
-                    ncols,
-                    ni,
-                    j_in,
-                    tables,
-                    sh,
-                    n_int,
-                    ind,
-                    fk * f_k,
-                    fj * f_j,
-                    shaded,
-                )
-                if wk > 0:
-                    fk, fj = _load_rows(vr, va, swap, a1, jc, c_lo, ncols + 2, shaded)
+                # The slab's slice a0, then (between slices) a1 blended in with weight w.
+                for which in range(2 if wk > 0 else 1):
+                    a = a0 if which == 0 else a1
+                    fk, fj = _load_rows(vr, va, swap, a, jc, c_lo, ncols + 2, shaded)
                     _fill_row(
                         S,
                         r,
                         wk,
-                        False,
+                        which == 0,
                         vr,
                         c_lo,
                         ncols,

@@ -325,11 +325,7 @@ def render(
     if light_mode == "volume":
         lv_layout = _light_layout(prepared, scene, fac.axis, m, fast, lit, want_indirect)
     elif light_mode == "interleaved":
-        l_vox = fac.direction_in(geometry, d_l)
-        from_behind = bool(l_vox[2] < 0)
-        shear_l = (float(l_vox[1] / l_vox[2]) / m, float(l_vox[0] / l_vox[2]) / m)
-        light_plane = ImagePlane.covering(shear_l, nj, ni, kappa)
-        ds_l = geometry.spacing_xyz[fac.axis] / abs(d_l[fac.axis]) * h
+        light_plane, ds_l, from_behind = _light_plane(geometry, fac, d_l, (nj, ni), kappa, h, m)
         light = LightPropagator(
             light_plane,
             ds_l,
@@ -343,11 +339,7 @@ def render(
         peak = layout.grad_peak
         c = settings.w_direct * layout.grad_scale / peak if peak > 0 else 0.0
         shading = (c, -d_l, -d_v, settings.specular_exponent)
-    w_i = None
-    if want_indirect:
-        lo, top = prepared.value_range()
-        span = top - lo
-        w_i = (lo, settings.w_indirect / span if span > 0 else 0.0)
+    w_i = _indirect_weight_args(prepared, settings.w_indirect) if want_indirect else None
     source = _Source(
         layout,
         flip=fac.flip,
@@ -406,6 +398,23 @@ def _finish(scene, model, prepared, inter, plane, fac, view, m, light_mode, t0, 
     )
 
 
+def _light_plane(geometry, fac, d_l, size, kappa, h, m):
+    """The interleaved light buffer's plane in the view's slice frame, the light's path length
+    through one slab and whether it enters the slabs from the back."""
+    l_vox = fac.direction_in(geometry, d_l)
+    shear_l = (float(l_vox[1] / l_vox[2]) / m, float(l_vox[0] / l_vox[2]) / m)
+    plane = ImagePlane.covering(shear_l, size[0], size[1], kappa)
+    ds_l = geometry.spacing_xyz[fac.axis] / abs(d_l[fac.axis]) * h
+    return plane, ds_l, bool(l_vox[2] < 0)
+
+
+def _indirect_weight_args(prepared: Prepared, w_indirect: float) -> tuple[float, float]:
+    """``(v_lo, w_indirect / span)``: ``w_I = clip((v − v_lo) · scale, 0, 1)`` (§4 (2))."""
+    lo, top = prepared.value_range()
+    span = top - lo
+    return lo, w_indirect / span if span > 0 else 0.0
+
+
 def _fused(scene: Scene) -> bool:
     """Whether the fused engine renders this scene (it composites at full resolution only)."""
     return scene.ivrom.engine == "fused" and scene.ivrom.intermediate_scale == 1.0
@@ -426,11 +435,7 @@ def _render_fused(
     if light_mode == "volume":
         lv_layout = _light_layout(prepared, scene, fac.axis, 1, fast, lit, want_indirect)
     elif light_mode == "interleaved":
-        l_vox = fac.direction_in(geometry, d_l)
-        from_behind = bool(l_vox[2] < 0)
-        shear_l = (float(l_vox[1] / l_vox[2]), float(l_vox[0] / l_vox[2]))
-        light_plane = ImagePlane.covering(shear_l, nj, ni, kappa)
-        ds_l = geometry.spacing_xyz[fac.axis] / abs(d_l[fac.axis]) * h
+        light_plane, ds_l, from_behind = _light_plane(geometry, fac, d_l, (nj, ni), kappa, h, 1)
         buffers = _Buffers(
             light_plane, ds_l, scene.transfer.sigma_i_ratio, want_indirect, settings.indirect_post
         )
@@ -439,11 +444,7 @@ def _render_fused(
         peak = prepared.grad_peak
         c = settings.w_direct / peak if peak > 0 else 0.0
         shading = (c, -d_l, -d_v, settings.specular_exponent)
-    w_i = None
-    if want_indirect:
-        lo, top = prepared.value_range()
-        span = top - lo
-        w_i = (lo, settings.w_indirect / span if span > 0 else 0.0)
+    w_i = _indirect_weight_args(prepared, settings.w_indirect) if want_indirect else None
     slabs = FusedSlabs(
         flip=fac.flip,
         direct=want_direct,
