@@ -1,18 +1,19 @@
-"""The fused engine: IVROM's per-slab work as compiled loops (numba), one pass per slab.
+"""The fused engine: IVROM's per-slab work as compiled loops (numba).
 
 The NumPy engine (:mod:`ivrom.compositing` with the layouts of :mod:`ivrom.classification`)
-spends ~90 whole-window array passes per slab; each reads and writes memory. Here the same
-arithmetic runs voxel by voxel and pixel by pixel with every intermediate value in registers,
-and classification itself moves into the loop: a slab's σ_t, albedo, gradient and shading
-(Li et al. 2008, eqs. 8, 10, 15) are computed from the scalar values as the slab is
-composited, so each principal axis needs only the volume itself, laid out so that its slices'
-rows are contiguous (:class:`AxisVolume`), instead of ~14–28 bytes of classified channels per
-voxel. The image is the NumPy engine's to float32 rounding (``tests/test_fused.py``).
+spends ~90 whole-window array passes per slab, each through memory. Here a slab is composited
+tile by tile: a tile's voxel rows are classified into a small scratch buffer, then each pixel
+row runs as a few short loops whose intermediates stay in cache. Classification itself moves
+into the loop: a slab's σ_t, albedo, gradient and shading (Li et al. 2008, eqs. 8, 10, 15) are
+computed from the scalar values as the slab is composited, so each principal axis needs only
+the volume itself, laid out so that its slices' rows are contiguous (:class:`AxisVolume`),
+instead of ~14–28 bytes of classified channels per voxel. The image is the NumPy engine's to
+float32 rounding (``tests/test_fused.py``).
 
-Threads: row tiles of the intermediate image run in parallel (``prange``); each pixel belongs
-to one tile, so the image does not depend on the thread count. Intermediate rows are tiled
-``TILE`` at a time: a tile's voxels (``TILE + 1`` rows of them) are classified into a small
-scratch buffer that stays in cache while its pixels are composited.
+Threads: the rows of the intermediate image are cut into tiles of ``TILE`` rows, which one
+worker per thread takes round-robin with its own preallocated scratch (``TILE + 1`` voxel rows
+of 9 channels); each pixel belongs to one tile, so the image does not depend on the thread
+count.
 """
 
 from __future__ import annotations
@@ -338,21 +339,6 @@ def _row_span(row_cols, a0, a1, w, j_lo, j_hi, nj):
     if c_hi < 0:
         return -1, -1
     return c_lo, c_hi
-
-
-@njit(cache=True, inline="always", error_model="numpy")
-def _bil(S, c, y, x, fy, fx):
-    """Channel ``c`` of the scratch in ``bilinear``'s order: rows, then columns."""
-    top = S[c, y, x] * (np.float32(1.0) - fy) + S[c, y + 1, x] * fy
-    bot = S[c, y, x + 1] * (np.float32(1.0) - fy) + S[c, y + 1, x + 1] * fy
-    return top * (np.float32(1.0) - fx) + bot * fx
-
-
-@njit(cache=True, inline="always", error_model="numpy")
-def _bil2(A, y, x, fy, fx):
-    top = A[y, x] * (np.float32(1.0) - fy) + A[y + 1, x] * fy
-    bot = A[y, x + 1] * (np.float32(1.0) - fy) + A[y + 1, x + 1] * fy
-    return top * (np.float32(1.0) - fx) + bot * fx
 
 
 @njit(parallel=True, cache=True, error_model="numpy")
