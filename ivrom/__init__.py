@@ -1,4 +1,4 @@
-"""ivrom: IVROM (Li et al. 2008) in a NumPy Shear-Warp, measured against Mitsuba 3 path tracing.
+"""ivrom: IVROM (Li et al. 2008) in a Shear-Warp, measured against Mitsuba 3 path tracing.
 
 Public API
 ----------

@@ -11,6 +11,11 @@
 
 Every model scales its emission by ``L_g = E p(θ)`` (DESIGN.md §2), so radiances are physical
 and comparable with Mitsuba's.
+
+Two engines composite the slabs (``ivrom.engine``): ``fused`` (:mod:`ivrom.fused`, compiled
+loops that classify from the scalar values as they go) and ``numpy`` (:mod:`ivrom.compositing`
+over the classified layouts of :mod:`ivrom.classification`); they give the same image to
+float32 rounding. Everything around them (factorization, light modes, warp) is shared.
 """
 
 from __future__ import annotations
