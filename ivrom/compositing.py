@@ -33,6 +33,7 @@ from ivrom.shearwarp import ImagePlane, bilinear
 __all__ = [
     "SlabModel",
     "SliceSource",
+    "ViewTerms",
     "composite",
     "resolve_threads",
     "shadow_factor",
@@ -76,6 +77,40 @@ class SlabModel:
     sigma_i_ratio: float
     from_behind: bool
     early_termination: float
+
+
+@dataclass(frozen=True)
+class ViewTerms:
+    """What a view composites, beyond its geometry (both engines).
+
+    Attributes
+    ----------
+    flip : bool
+        The view walks ``k`` against the array index.
+    direct : bool
+        Composite the direct term.
+    shading : tuple or None
+        ``(c, to_light, to_viewer, n)``: eq. (10)'s weight ``w_D = min(|g| c, 1)`` for the
+        engine's gradient ``g``, the unit vectors ω' and ω (world) and eq. (8)'s exponent;
+        ``None``: unshaded.
+    indirect : tuple or None
+        ``(v_lo, scale)``: ``w_I = clip((v − v_lo) · scale, 0, 1)``; ``None``: no indirect term.
+    light : dict or None
+        Padded light-volume channels in the view's layout (``direct``, ``indirect``), or
+        ``None`` (interleaved buffer, or no light).
+    lit : bool
+        The direct term is lit (shadowed).
+    empty_space : bool
+        Skip empty slabs and transparent runs.
+    """
+
+    flip: bool
+    direct: bool
+    shading: tuple | None
+    indirect: tuple | None
+    light: dict | None
+    lit: bool
+    empty_space: bool
 
 
 def shadow_factor(tau_v: np.ndarray, rho: float, from_behind: bool) -> np.ndarray:

@@ -28,13 +28,13 @@ from numba import njit, prange
 from numba.extending import overload
 
 from ivrom.classification import TransferTable
+from ivrom.compositing import ViewTerms
 from ivrom.frames import VolumeGeometry
 from ivrom.light import LightVolume, _bracket, _union
 from ivrom.shearwarp import ImagePlane, factorize, sample_positions
 
 __all__ = [
     "AxisVolume",
-    "FusedSlabs",
     "axis_volume",
     "composite_fused",
     "gradient_peak",
@@ -1054,37 +1054,6 @@ class _Buffers:
         _light_end(self.T, self.I_cur, self.att_T, self.att_I, self.origin)
 
 
-@dataclass(frozen=True)
-class FusedSlabs:
-    """What the fused compositor needs of a view beyond the geometry.
-
-    Attributes
-    ----------
-    flip : bool
-        The view walks ``k`` against the array index.
-    direct : bool
-        Composite the direct term.
-    shading : tuple or None
-        ``(w_direct / max|∇v|, to_light, to_viewer, n)``, world vectors; ``None``: unshaded.
-    indirect : tuple or None
-        ``(v_lo, w_indirect / span)`` of ``w_I``; ``None``: no indirect term.
-    light : dict or None
-        Padded light-volume channels in the view's layout (``direct``, ``indirect``).
-    lit : bool
-        The direct term is lit (shadowed).
-    empty_space : bool
-        Skip empty slabs and transparent runs.
-    """
-
-    flip: bool
-    direct: bool
-    shading: tuple | None
-    indirect: tuple | None
-    light: dict | None
-    lit: bool
-    empty_space: bool
-
-
 def _light_arg(arr):
     if arr is None:
         return _DUMMY3
@@ -1094,7 +1063,7 @@ def _light_arg(arr):
 def composite_fused(
     vol: AxisVolume,
     table: TransferTable,
-    slabs: FusedSlabs,
+    slabs: ViewTerms,
     kappa: np.ndarray,
     plane: ImagePlane,
     model,

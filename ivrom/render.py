@@ -38,12 +38,11 @@ from ivrom.classification import (
     slice_shading,
     transfer_table,
 )
-from ivrom.compositing import SlabModel, composite, resolve_threads
+from ivrom.compositing import SlabModel, ViewTerms, composite, resolve_threads
 from ivrom.errors import InputError
 from ivrom.frames import VolumeGeometry
 from ivrom.fused import (
     AxisVolume,
-    FusedSlabs,
     _Buffers,
     axis_volume,
     composite_fused,
@@ -339,22 +338,21 @@ def render(
             indirect_post=settings.indirect_post,
         )
 
-    shading = None
-    if shaded and want_direct:
-        peak = layout.grad_peak
-        c = settings.w_direct * layout.grad_scale / peak if peak > 0 else 0.0
-        shading = (c, -d_l, -d_v, settings.specular_exponent)
-    w_i = _indirect_weight_args(prepared, settings.w_indirect) if want_indirect else None
-    source = _Source(
-        layout,
-        flip=fac.flip,
-        direct=want_direct,
-        shading=shading,
-        indirect=w_i,
-        light=lv_layout,
-        lit=lit,
-        empty_space=fast.empty_space,
+    peak = layout.grad_peak
+    terms = _view_terms(
+        scene,
+        prepared,
+        fac,
+        fast,
+        lit,
+        shaded,
+        want_indirect,
+        want_direct,
+        lv_layout,
+        d_v,
+        layout.grad_scale / peak if peak > 0 else 0.0,
     )
+    source = _Source(layout, terms)
     plane = ImagePlane.covering((fac.shear[0] / m, fac.shear[1] / m), nj, ni, kappa)
     ds_v = fac.ds_world * h
     rho = 0.0
@@ -420,6 +418,27 @@ def _indirect_weight_args(prepared: Prepared, w_indirect: float) -> tuple[float,
     return lo, w_indirect / span if span > 0 else 0.0
 
 
+def _view_terms(
+    scene, prepared, fac, fast, lit, shaded, want_indirect, want_direct, light, d_v, grad_factor
+) -> ViewTerms:
+    """The view's :class:`~ivrom.compositing.ViewTerms`; ``grad_factor`` turns the engine's
+    gradient into ``|∇v| / max|∇v|`` (eq. 10's ``w_D`` before ``w_direct``)."""
+    settings = scene.ivrom
+    shading = None
+    if shaded and want_direct:
+        c = settings.w_direct * grad_factor
+        shading = (c, -scene.light_direction, -d_v, settings.specular_exponent)
+    return ViewTerms(
+        flip=fac.flip,
+        direct=want_direct,
+        shading=shading,
+        indirect=_indirect_weight_args(prepared, settings.w_indirect) if want_indirect else None,
+        light=light,
+        lit=lit,
+        empty_space=fast.empty_space,
+    )
+
+
 def _fused(scene: Scene) -> bool:
     """Whether the fused engine renders this scene (it composites at full resolution only)."""
     return scene.ivrom.engine == "fused" and scene.ivrom.intermediate_scale == 1.0
@@ -444,20 +463,19 @@ def _render_fused(
         buffers = _Buffers(
             light_plane, ds_l, scene.transfer.sigma_i_ratio, want_indirect, settings.indirect_post
         )
-    shading = None
-    if shaded and want_direct:
-        peak = prepared.grad_peak
-        c = settings.w_direct / peak if peak > 0 else 0.0
-        shading = (c, -d_l, -d_v, settings.specular_exponent)
-    w_i = _indirect_weight_args(prepared, settings.w_indirect) if want_indirect else None
-    slabs = FusedSlabs(
-        flip=fac.flip,
-        direct=want_direct,
-        shading=shading,
-        indirect=w_i,
-        light=lv_layout,
-        lit=lit,
-        empty_space=fast.empty_space,
+    peak = prepared.grad_peak if shaded and want_direct else 0.0
+    slabs = _view_terms(
+        scene,
+        prepared,
+        fac,
+        fast,
+        lit,
+        shaded,
+        want_indirect,
+        want_direct,
+        lv_layout,
+        d_v,
+        1.0 / peak if peak > 0 else 0.0,
     )
     plane = ImagePlane.covering(fac.shear, nj, ni, kappa)
     rho = abs(d_v[fac.axis]) / abs(d_l[fac.axis]) if light_mode == "interleaved" else 0.0
@@ -534,34 +552,21 @@ class _Source:
     def __init__(
         self,
         layout: AxisLayout,
-        *,
-        flip: bool,
-        direct: bool,
-        shading: tuple | None,
-        indirect: tuple[float, float] | None,
-        light: dict | None,
-        lit: bool,
-        empty_space: bool,
+        terms: ViewTerms,
     ):
         self.L = layout
-        self.flip = flip
-        self.direct = direct
-        self.shading = shading
-        self.indirect = indirect
-        self.light = light
-        self.lit = lit
-        self.empty_space = empty_space
+        self.terms = terms
         nk, nj, ni = layout.shape
         self.nk = nk
         self._full = np.array([0, nj - 1, 0, ni - 1])
 
     def _index(self, k: int) -> int:
-        return self.L.shape[0] - 1 - k if self.flip else k
+        return self.L.shape[0] - 1 - k if self.terms.flip else k
 
     def slab(self, kappa: float):
         k0, k1, w = _bracket(kappa, self.nk)
         a0, a1 = self._index(k0), self._index(k1)
-        if not self.empty_space:
+        if not self.terms.empty_space:
             return a0, a1, w, self._full, None
         bounds = self.L.bounds
         box = _union(bounds[a0], bounds[a1]) if w > 0 else bounds[a0]
@@ -585,20 +590,22 @@ class _Source:
             "sigma": as_float32(L.sigma[k, rows, cols], signed=False),
             "albedo": as_float32(L.albedo[k, :, rows, cols], signed=False),
         }
-        if self.direct and self.shading is not None:
-            c, to_light, to_viewer, n = self.shading
+        if self.terms.direct and self.terms.shading is not None:
+            c, to_light, to_viewer, n = self.terms.shading
             out["shade"] = slice_shading(L.grad[k, :, rows, cols], c, to_light, to_viewer, n)
-        if self.indirect is not None:
-            lo, scale = self.indirect
+        if self.terms.indirect is not None:
+            lo, scale = self.terms.indirect
             w = np.subtract(_clamped(L.v[k], rows, cols), np.float32(lo), dtype=np.float32)
             w *= np.float32(scale)
             np.clip(w, 0.0, 1.0, out=w)
             out["w_i"] = w
-        if self.light is not None:
-            if self.lit:
-                out["light_direct"] = as_float32(self.light["direct"][k, rows, cols], signed=False)
-            if self.indirect is not None:
-                li = self.light["indirect"][k, rows, cols]
+        if self.terms.light is not None:
+            if self.terms.lit:
+                out["light_direct"] = as_float32(
+                    self.terms.light["direct"][k, rows, cols], signed=False
+                )
+            if self.terms.indirect is not None:
+                li = self.terms.light["indirect"][k, rows, cols]
                 out["light_indirect"] = as_float32(li, signed=False)
         return out
 
