@@ -354,18 +354,7 @@ def render(
     )
     source = _Source(layout, terms)
     plane = ImagePlane.covering((fac.shear[0] / m, fac.shear[1] / m), nj, ni, kappa)
-    ds_v = fac.ds_world * h
-    rho = 0.0
-    if light_mode == "interleaved":
-        rho = abs(d_v[fac.axis]) / abs(d_l[fac.axis])
-    slab = SlabModel(
-        ds_v=ds_v,
-        rho=rho,
-        shadow=settings.shadow if lit else "none",
-        sigma_i_ratio=scene.transfer.sigma_i_ratio,
-        from_behind=from_behind,
-        early_termination=settings.early_termination,
-    )
+    slab = _slab_model(scene, fac, d_v, h, lit, light_mode, from_behind)
     inter = composite(
         source,
         kappa,
@@ -416,6 +405,20 @@ def _indirect_weight_args(prepared: Prepared, w_indirect: float) -> tuple[float,
     lo, top = prepared.value_range()
     span = top - lo
     return lo, w_indirect / span if span > 0 else 0.0
+
+
+def _slab_model(scene, fac, d_v, h, lit, light_mode, from_behind) -> SlabModel:
+    """What one slab of this view emits and how it is lit (both engines)."""
+    settings, d_l = scene.ivrom, scene.light_direction
+    rho = abs(d_v[fac.axis]) / abs(d_l[fac.axis]) if light_mode == "interleaved" else 0.0
+    return SlabModel(
+        ds_v=fac.ds_world * h,
+        rho=rho,
+        shadow=settings.shadow if lit else "none",
+        sigma_i_ratio=scene.transfer.sigma_i_ratio,
+        from_behind=from_behind,
+        early_termination=settings.early_termination,
+    )
 
 
 def _view_terms(
@@ -478,15 +481,7 @@ def _render_fused(
         1.0 / peak if peak > 0 else 0.0,
     )
     plane = ImagePlane.covering(fac.shear, nj, ni, kappa)
-    rho = abs(d_v[fac.axis]) / abs(d_l[fac.axis]) if light_mode == "interleaved" else 0.0
-    slab = SlabModel(
-        ds_v=fac.ds_world * h,
-        rho=rho,
-        shadow=settings.shadow if lit else "none",
-        sigma_i_ratio=scene.transfer.sigma_i_ratio,
-        from_behind=from_behind,
-        early_termination=settings.early_termination,
-    )
+    slab = _slab_model(scene, fac, d_v, h, lit, light_mode, from_behind)
     if progress is None:
         progress = sys.stderr.isatty() and kappa.size * plane.size[0] * plane.size[1] > 4e7
     inter = composite_fused(
