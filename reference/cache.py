@@ -223,7 +223,7 @@ def reference_cached(
     passes: int = MIN_PASSES,
     seed: int = 0,
     max_depth: int = -1,
-    rr_depth: int = 5,
+    rr_depth: int | None = None,
     integrator: str = "volpath",
     crop: bool = True,
     bricks: str | int = "auto",

@@ -111,7 +111,11 @@ def add_reference_commands(subparsers: Any) -> None:
         "(default: reference.max_depth)",
     )
     p.add_argument(
-        "--rr-depth", type=int, default=5, help="Russian roulette from this depth (default 5)"
+        "--rr-depth",
+        type=int,
+        default=None,
+        help="Russian roulette from this depth (default: 5 where every albedo is <= 0.95, "
+        "else none, with a depth cap)",
     )
     p.add_argument(
         "--integrator",

@@ -1,11 +1,12 @@
 """Mitsuba estimators of the scene's radiance, with per-pixel error bars.
 
-Three estimators (DESIGN.md §4): *single* scattering is ``volpath`` with ``max_depth = 2`` (camera
-ray → one scattering event → light), *multiple* is ``max_depth = −1`` (unbounded, Russian roulette
-from ``rr_depth`` on), and *multiple_only* is their difference. Single and multiple are rendered
-with the same seed in each pass, so their paths agree up to the first scattering event and the
-difference carries only the multiple-scattering noise. Where the albedo is zero wherever σ_t is not,
-every order above one vanishes: multiple equals single and is not rendered.
+Three estimators (``docs/design.md``, "The reference"): *single* scattering is ``volpath`` with
+``max_depth = 2`` (camera ray → one scattering event → light), *multiple* is every order (the path
+depth and Russian roulette chosen by :func:`roulette`), and *multiple_only* is their difference.
+Single and multiple are rendered with the same seed in each pass, so their paths agree up to the
+first scattering event and the difference carries only the multiple-scattering noise. Where the
+albedo is zero wherever σ_t is not, every order above one vanishes: multiple equals single and is
+not rendered.
 
 Integrator: ``volpath``. With a one-channel σ_t its free-flight sampling is exact in every colour
 channel, and the RGB albedo only weights the path (``σ_s / σ_t`` at a real collision), so it is
@@ -47,6 +48,7 @@ __all__ = [
     "reference_scene",
     "relative_stderr",
     "render_reference",
+    "roulette",
     "validate_settings",
     "write_reference_exr",
 ]
@@ -55,7 +57,61 @@ ESTIMATORS: tuple[str, ...] = ("single", "multiple", "multiple_only")
 SINGLE_DEPTH = 2
 #: Bumped whenever the estimators or the mapping of a scene onto Mitsuba (ivrom.frames) change
 #: meaning; part of the cache key. 2: the paper's view angles became the camera's own rotations.
-FORMAT_VERSION = 2
+#: 3: air between the medium and every cube face; the roulette rule of :func:`roulette`.
+FORMAT_VERSION = 3
+
+#: volpath keeps a path at Russian roulette with probability ``min(max throughput, 0.95)``.
+RR_SURVIVAL_CAP = 0.95
+#: Mitsuba's default first depth of Russian roulette.
+MITSUBA_RR_DEPTH = 5
+#: Without roulette, the depth cap is where ``albedo_max ** depth`` falls below this …
+TRUNCATION_WEIGHT = 1e-4
+#: … within these bounds (a conservative medium, albedo 1, gets the upper one).
+MIN_CAPPED_DEPTH, MAX_CAPPED_DEPTH = 64, 2048
+
+
+def roulette(
+    albedo_max: float, max_depth: int = -1, rr_depth: int | None = None
+) -> tuple[int, int, str]:
+    """The multiple estimator's path depth and Russian-roulette depth, and the rule that chose them.
+
+    Mitsuba's roulette keeps a path with probability ``q = min(max throughput, 0.95)`` and divides
+    its throughput by ``q``. Where every albedo is at most 0.95 this is analogue absorption: the
+    weights stay at 1 after the first roulette, so Mitsuba's default (``rr_depth = 5``, unbounded
+    depth) is kept. Above 0.95 a surviving weight grows by ``albedo / 0.95`` per bounce and the
+    per-pixel standard errors become heavy-tailed: on a semi-infinite albedo-0.99 slab two seeds'
+    standard errors differed 2–3×. There roulette is switched off (``rr_depth = max_depth``) and
+    the depth capped at ``n = ceil(ln(TRUNCATION_WEIGHT) / ln(albedo_max))`` bounces, clipped to
+    ``[MIN_CAPPED_DEPTH, MAX_CAPPED_DEPTH]``: no path beyond it carries more than that weight.
+    Measured there (``docs/design.md``, "The reference"): seeds agree and their standard errors
+    within a few per cent, Chandrasekhar's H-function law holds, and at equal error it is cheaper.
+
+    Parameters
+    ----------
+    albedo_max : float
+        The largest albedo channel wherever σ_t is non-zero.
+    max_depth : int
+        −1 for every order, or an explicit cap ≥ 2 (kept; roulette off above 0.95 albedo).
+    rr_depth : int, optional
+        An explicit roulette depth overrides the rule.
+
+    Returns
+    -------
+    (max_depth, rr_depth, rule) : int, int, str
+    """
+    if rr_depth is not None:
+        return max_depth, rr_depth, "as requested"
+    if albedo_max <= RR_SURVIVAL_CAP:
+        return max_depth, MITSUBA_RR_DEPTH, "albedo <= 0.95: Mitsuba's roulette from depth 5"
+    if max_depth == -1:
+        n = math.ceil(math.log(TRUNCATION_WEIGHT) / math.log(albedo_max)) if albedo_max < 1 else 0
+        max_depth = int(min(max(n, MIN_CAPPED_DEPTH), MAX_CAPPED_DEPTH))
+        rule = f"albedo > 0.95: no roulette, depth cap {max_depth} (albedo_max^cap <= 1e-4)"
+    else:
+        rule = "albedo > 0.95: no roulette, depth cap as requested"
+    return max_depth, max_depth, rule
+
+
 #: Samples (pixels × spp) per ``mi.render`` call; more passes are used beyond it.
 MAX_SAMPLES_PER_CALL = 1 << 24
 MIN_PASSES = 4
@@ -191,7 +247,14 @@ def _progress(total: int, enabled: bool | None):
 
 
 def validate_settings(
-    spp, passes, seed, max_depth=-1, target_rel_stderr=None, max_seconds=None, **_ignored
+    spp,
+    passes,
+    seed,
+    max_depth=-1,
+    target_rel_stderr=None,
+    max_seconds=None,
+    rr_depth=None,
+    **_ignored,
 ) -> None:
     """Check estimator settings before anything is probed or rendered.
 
@@ -218,6 +281,10 @@ def validate_settings(
         raise InputError(f"--max-depth must be an integer, got {max_depth!r}")
     if max_depth != -1 and max_depth < SINGLE_DEPTH:
         raise InputError(f"--max-depth must be -1 or at least {SINGLE_DEPTH}, got {max_depth}")
+    if rr_depth is not None and (
+        isinstance(rr_depth, bool) or not isinstance(rr_depth, int) or rr_depth < 1
+    ):
+        raise InputError(f"--rr-depth must be a positive integer, got {rr_depth!r}")
 
 
 def render_reference(
@@ -229,7 +296,7 @@ def render_reference(
     variant: str | None = None,
     threads: int | None = None,
     max_depth: int = -1,
-    rr_depth: int = 5,
+    rr_depth: int | None = None,
     integrator: str = "volpath",
     crop: bool = True,
     bricks: str | int = "auto",
@@ -255,9 +322,10 @@ def render_reference(
     threads : int, optional
         DrJit worker threads (``dr.set_thread_count``); default: DrJit's (all cores).
     max_depth : int
-        The multiple estimator's depth: −1 unbounded (Russian roulette), or a stated cap ≥ 2.
-    rr_depth : int
-        Depth from which Russian roulette may end paths (Mitsuba's default 5).
+        The multiple estimator's depth: −1 every order (as :func:`roulette` resolves it), or a
+        stated cap ≥ 2.
+    rr_depth : int, optional
+        Depth from which Russian roulette may end paths; default :func:`roulette`'s rule.
     integrator : str
         ``volpath`` (default, see the module notes) or ``volpathmis``.
     crop, bricks
@@ -281,24 +349,19 @@ def render_reference(
     InputError
         Impossible parameters or an unusable scene.
     """
-    validate_settings(spp, passes, seed, max_depth, target_rel_stderr, max_seconds)
+    validate_settings(spp, passes, seed, max_depth, target_rel_stderr, max_seconds, rr_depth)
     t_start = time.perf_counter()
     variant = choose_variant(variant, cache_dir=probe_cache_dir)
     mi = activate(variant, threads)
     import drjit as dr
 
     ref = reference_scene(scene)
-    tr = translate(
-        ref,
-        max_depth=max_depth,
-        rr_depth=rr_depth,
-        integrator=integrator,
-        crop=crop,
-        bricks=bricks,
-    )
+    tr = translate(ref, integrator=integrator, crop=crop, bricks=bricks)
+    depth, rr, rule = roulette(tr.albedo_max, max_depth, rr_depth)
     mi_scene = mi.load_dict(tr.scene_dict)
-    single_integrator = mi.load_dict(integrator_dict(integrator, SINGLE_DEPTH, rr_depth))
-    multiple_integrator = mi_scene.integrator()
+    # Single scattering ends at depth 2, before any roulette.
+    single_integrator = mi.load_dict(integrator_dict(integrator, SINGLE_DEPTH, MITSUBA_RR_DEPTH))
+    multiple_integrator = mi.load_dict(integrator_dict(integrator, depth, rr))
     if tr.albedo_zero:
         skip_reason = "albedo is zero wherever sigma_t is not: multiple equals single"
     elif max_depth == SINGLE_DEPTH:
@@ -375,8 +438,11 @@ def render_reference(
         "spp_per_pass": spp_per_pass,
         "seed": int(seed),
         "seeds": seeds,
-        "max_depth": {"single": SINGLE_DEPTH, "multiple": int(max_depth)},
-        "rr_depth": int(rr_depth),
+        "max_depth": {"single": SINGLE_DEPTH, "multiple": int(depth)},
+        "max_depth_requested": int(max_depth),
+        "rr_depth": int(rr),
+        "roulette": rule,
+        "albedo_max": tr.albedo_max,
         "multiple_rendered": skip_reason is None,
         "multiple_note": skip_reason or "same seeds as single",
         "phase": {"type": ref.phase.type, "g": float(ref.phase.g)},

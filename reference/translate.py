@@ -12,16 +12,24 @@ whole box (DESIGN.md §4), so the layout here skips what the scene does not need
   so the cropped grid's voxel centres are the original's; the margin voxels have σ_t = 0, so the
   trilinear field inside the cropped box (clamped at its faces) equals the original one, and
   outside it the original field is zero: the crop is exact.
+- *air margin*: each ``cube`` is larger than its grid's box by :data:`AIR_MARGIN_VOXELS` of a voxel
+  (at least :data:`GAP_EPSILONS` ray epsilons) on every face that no other brick touches. After a
+  null interface Mitsuba restarts the ray ``(1 + max|p|)·ε`` beyond the face; where the medium
+  touched the face the camera ray skipped that layer's optical depth and the light did not (−0.95 %,
+  4.6 σ, on a 16³ slab of optical depth 1.6 scaled ×0.001). Mitsuba's heterogeneous medium samples
+  collisions only inside its grid's box (``intersect_aabb`` of σ_t), so the margin is air and the
+  field inside the box is unchanged; measured: the same slab within 0.3 σ at every scale, and no
+  black pixels at optical depth 160 (``docs/design.md``, "The reference").
 - *bricks*: the cropped region is split into cubes of ``b³`` voxels, each a null-BSDF cube with its
   own medium and majorant; bricks whose field is zero everywhere are left out. Each brick's grid
   holds its own voxels plus a one-voxel halo, so that trilinear lookups near its faces blend with
-  the neighbours exactly as in the unbricked grid; the grid's box is therefore one voxel larger than
-  its cube on each side (never smaller: a grid box smaller than the shape gives black pixels,
-  mitsuba3 issue 336). Cube faces are inset by 1e-3 of the half size, and by at least twice the
-  ray epsilon, so that no two share a face (DESIGN.md §4: at 1e-4 the ray epsilon loses track of
-  the medium; 1e-3 matched). The medium in the gaps is missing: radiance is biased low by about
-  the inset over the brick size (measured on the phantom with 16-voxel bricks: −0.07 % single,
-  −0.11 % multiple scattering, each 2 standard errors; 32-voxel bricks: −0.02 %, −0.05 %).
+  the neighbours exactly as in the unbricked grid. Faces shared with another brick are inset by
+  1e-3 of the half size, and by at least twice the ray epsilon, so that no two cubes share a face;
+  the medium in that gap and the ray epsilon behind it are missing wherever the field is non-zero
+  on the face (measured on the phantom with 16-voxel bricks: −0.07 % single, −0.11 % multiple
+  scattering). The automatic layout therefore only splits where the field is zero on every shared
+  face (:func:`faces_are_air`); a forced brick size records ``medium.shared_faces_air = false`` in
+  the provenance when it cuts the medium.
 - a cost model (:func:`layout_cost`) decides whether bricks pay and of which size: one dense voxel
   in a sparse medium made bricks 17–24× faster, while on the dense-skulled phantom they are slower.
 """
@@ -48,9 +56,11 @@ __all__ = [
     "Brick",
     "MediumLayout",
     "Translation",
+    "air_margin",
     "box_matrices",
     "brick_inset",
     "crop_bounds",
+    "faces_are_air",
     "integrator_dict",
     "layout_cost",
     "plan_layout",
@@ -78,7 +88,10 @@ _BRICK_GAIN = 0.5
 MAX_AUTO_BRICKS = 64
 MAX_BRICKS = 512
 
-#: Inset of each brick's cube faces, as a fraction of its smallest half size (DESIGN.md §4) …
+#: Air between each grid's box and its cube, in voxels of the smallest spacing, on every face that
+#: no other brick shares (module notes) …
+AIR_MARGIN_VOXELS = 0.5
+#: Inset of each brick's shared cube faces, as a fraction of its smallest half size …
 BRICK_SHRINK = 1e-3
 #: … but at least this many ray epsilons: a ray leaving a cube starts ``(1 + max|p|) ε`` beyond
 #: the face (Mitsuba's ``offset_p``, ``ε = 1500 · 2⁻²⁴``); if it started past the next cube's face
@@ -167,7 +180,15 @@ class Translation:
     shape_zyx : tuple of int
         The volume's shape.
     brick_inset : float
-        How far each brick's cube faces are moved in, world units (0 for one medium).
+        How far each brick's shared cube faces are moved in, world units (0 for one medium).
+    air_margin : float
+        How far the cubes' other faces lie beyond their grids' boxes, world units.
+    shared_faces_air : bool
+        The field is zero on every face two bricks share (always true for one medium): no medium
+        is lost to the gaps between cubes.
+    albedo_max : float
+        The largest albedo channel wherever the σ_t field is non-zero (it sets the roulette rule,
+        :func:`reference.estimators.roulette`).
     """
 
     scene_dict: dict[str, Any]
@@ -175,10 +196,18 @@ class Translation:
     albedo_zero: bool
     shape_zyx: tuple[int, int, int]
     brick_inset: float = 0.0
+    air_margin: float = 0.0
+    shared_faces_air: bool = True
+    albedo_max: float = 0.0
 
     def summary(self) -> dict[str, Any]:
-        """The layout's :meth:`MediumLayout.summary` plus the brick inset."""
-        return {**self.layout.summary(), "brick_inset": self.brick_inset}
+        """The layout's :meth:`MediumLayout.summary` plus the brick inset and the air margin."""
+        return {
+            **self.layout.summary(),
+            "brick_inset": self.brick_inset,
+            "air_margin": self.air_margin,
+            "shared_faces_air": self.shared_faces_air,
+        }
 
 
 def crop_bounds(sigma_t: np.ndarray, margin: int = 1) -> tuple[tuple[int, ...], tuple[int, ...]]:
@@ -281,7 +310,8 @@ def plan_layout(
     bricks : ``"auto"``, ``"off"`` or int
         ``auto``: the cheapest under :func:`layout_cost` of one medium and of cubic bricks that
         split the longest axis in ``SPLITS`` parts (at most ``MAX_AUTO_BRICKS``), bricks only if
-        they beat one medium by the factor ``_BRICK_GAIN``; an int forces that brick size.
+        they beat one medium by the factor ``_BRICK_GAIN`` and the field is zero on every face two
+        bricks share (:func:`faces_are_air`); an int forces that brick size.
 
     Raises
     ------
@@ -324,10 +354,46 @@ def plan_layout(
         candidate = _bricks_of_size(sigma_t, lo, hi, size)
         if len(candidate) > MAX_AUTO_BRICKS:
             continue
+        if not faces_are_air(sigma_t, candidate, lo, hi):
+            continue
         cost = layout_cost(candidate, spacing_zyx, real, crossing_cost)
         if cost < _BRICK_GAIN * cost_single and cost < best.cost:
             best = MediumLayout(shape, lo, hi, candidate, size, cost, cost_single)
     return best
+
+
+def _shared_sides(brick: Brick, lo, hi) -> tuple[tuple[bool, bool], ...]:
+    """Per axis ``(z, y, x)``: whether the brick's low and high faces lie inside the cropped region
+    ``[lo, hi)`` (shared with a neighbour) rather than on its boundary."""
+    return tuple((brick.lo[a] > lo[a], brick.hi[a] < hi[a]) for a in range(3))
+
+
+def faces_are_air(sigma_t: np.ndarray, bricks: tuple[Brick, ...], lo, hi) -> bool:
+    """Whether the trilinear σ_t field is zero on every face that a brick shares with another.
+
+    A face between voxel layers ``k − 1`` and ``k`` blends those two layers (and, in its plane,
+    one more voxel on each side): it is air when they are zero over the face grown by one voxel.
+    Only there may the cubes' gap and the ray epsilon behind it go without medium.
+    """
+    for b in bricks:
+        for a, (low, high) in enumerate(_shared_sides(b, lo, hi)):
+            for shared, k in ((low, b.lo[a]), (high, b.hi[a])):
+                if not shared:
+                    continue
+                region = [slice(max(lo[c], b.lo[c] - 1), min(hi[c], b.hi[c] + 1)) for c in range(3)]
+                region[a] = slice(k - 1, k + 1)
+                if np.any(sigma_t[tuple(region)] > 0):
+                    return False
+    return True
+
+
+def air_margin(geometry: VolumeGeometry) -> float:
+    """How far a cube's unshared faces lie beyond its grid's box, world units: ``AIR_MARGIN_VOXELS``
+    of the smallest voxel spacing, at least ``GAP_EPSILONS`` ray epsilons at the box's largest
+    coordinate plus the margin."""
+    s = float(np.min(geometry.spacing_xyz))
+    largest = float(np.max(np.abs(geometry.box_min))) + s
+    return max(AIR_MARGIN_VOXELS * s, 4.0 * GAP_EPSILONS * (1.0 + largest) * _RAY_EPSILON)
 
 
 def brick_inset(geometry: VolumeGeometry, bricks: tuple[Brick, ...]) -> float:
@@ -342,19 +408,22 @@ def brick_inset(geometry: VolumeGeometry, bricks: tuple[Brick, ...]) -> float:
 
 
 def box_matrices(
-    geometry: VolumeGeometry, lo_zyx, hi_zyx, inset: float = 0.0
+    geometry: VolumeGeometry, lo_zyx, hi_zyx, inset: float = 0.0, grow_lo=0.0, grow_hi=0.0
 ) -> tuple[np.ndarray, np.ndarray]:
     """``to_world`` of a ``cube`` (``[-1, 1]³``) and of a ``gridvolume`` (``[0, 1]³``) over the
     voxels ``[lo, hi)``.
 
-    The box's faces are the voxels' outer faces, from :meth:`VolumeGeometry.index_to_world`
+    The grid's box faces are the voxels' outer faces, from :meth:`VolumeGeometry.index_to_world`
     (voxel centres ± ½), so a grid over exactly those voxels keeps IVROM's voxel centres. For the
-    whole grid these are :func:`ivrom.frames.mitsuba_transforms`' ``cube`` and ``grid``.
+    whole grid with no offsets these are :func:`ivrom.frames.mitsuba_transforms`' ``cube`` and
+    ``grid``.
 
     Parameters
     ----------
     inset : float
         The cube's (not the grid's) faces move in by this much, world units.
+    grow_lo, grow_hi : float or array of 3 floats
+        Then its low and high faces move out by this much per world axis ``(x, y, z)``.
 
     Returns
     -------
@@ -364,9 +433,10 @@ def box_matrices(
     hi_ijk = np.asarray(hi_zyx, dtype=float)[::-1]
     p0 = geometry.index_to_world(lo_ijk - 0.5)
     p1 = geometry.index_to_world(hi_ijk - 0.5)
-    centre, half = 0.5 * (p0 + p1), 0.5 * (p1 - p0)
-    cube = np.diag([*(half - inset), 1.0])
-    cube[:3, 3] = centre
+    c0 = p0 + inset - np.asarray(grow_lo, dtype=float)
+    c1 = p1 - inset + np.asarray(grow_hi, dtype=float)
+    cube = np.diag([*(0.5 * (c1 - c0)), 1.0])
+    cube[:3, 3] = 0.5 * (c0 + c1)
     grid = np.diag([*(p1 - p0), 1.0])
     grid[:3, 3] = p0
     return cube, grid
@@ -444,7 +514,8 @@ def translate(
     # Albedo matters wherever the trilinear σ_t field is non-zero: the non-zero voxels and their
     # 26 neighbours (their albedo is blended in there).
     reach = maximum_filter(cls.sigma_t, size=3, mode="nearest") > 0
-    albedo_zero = not bool(np.any(cls.albedo[reach] > 0))
+    albedo_max = float(cls.albedo[reach].max()) if np.any(reach) else 0.0
+    albedo_zero = not albedo_max > 0.0
 
     d = {
         "type": "scene",
@@ -474,11 +545,19 @@ def translate(
     }
     several = len(layout.bricks) > 1
     inset = brick_inset(geometry, layout.bricks)
+    margin = air_margin(geometry)
     for n, brick in enumerate(layout.bricks):
-        cube, grid = box_matrices(geometry, brick.lo, brick.hi, inset=inset)
+        # Shared faces move in by the inset; the others out by the air margin, plus the inset
+        # that box_matrices takes off every face. Per axis in world order (x, y, z).
+        sides = _shared_sides(brick, layout.crop_lo, layout.crop_hi)[::-1]
+        grow_lo = np.array([0.0 if low else margin + inset for low, _ in sides])
+        grow_hi = np.array([0.0 if high else margin + inset for _, high in sides])
+        cube, grid = box_matrices(
+            geometry, brick.lo, brick.hi, inset=inset, grow_lo=grow_lo, grow_hi=grow_hi
+        )
         if not several:
-            # One medium: the grid covers exactly the cube's voxels (no halo needed: beyond the
-            # crop margin σ_t is zero), so grid box = cube box.
+            # One medium: the grid covers exactly the cropped voxels (no halo needed: beyond the
+            # crop margin σ_t is zero).
             grid_lo, grid_hi = brick.lo, brick.hi
         else:
             grid_lo, grid_hi = brick.grid_lo, brick.grid_hi
@@ -513,7 +592,9 @@ def translate(
                 "phase": _phase_dict(scene),
             },
         }
-    return Translation(d, layout, albedo_zero, tuple(int(n) for n in v.shape), inset)
+    air = faces_are_air(cls.sigma_t, layout.bricks, layout.crop_lo, layout.crop_hi)
+    shape = tuple(int(n) for n in v.shape)
+    return Translation(d, layout, albedo_zero, shape, inset, margin, air, albedo_max)
 
 
 def to_mitsuba_dict(scene: Scene, **kwargs: Any) -> dict[str, Any]:

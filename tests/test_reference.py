@@ -38,6 +38,7 @@ from reference.translate import (
     box_matrices,
     brick_inset,
     crop_bounds,
+    faces_are_air,
     plan_layout,
     to_mitsuba_dict,
     translate,
@@ -422,11 +423,14 @@ def test_scene_dict_follows_design():
     medium = media[0]["interior"]
     assert medium["phase"] == {"type": "hg", "g": 0.3}
     assert media[0]["bsdf"] == {"type": "null"}
-    # One medium: the grid's box is the cube's box (mitsuba3 issue 336).
+    # One medium: the cube is the grid's box grown by the air margin on every face, so that the
+    # ray restarting behind the cube's face starts in air (reference/translate.py).
     cube = np.array(media[0]["to_world"].matrix)
     grid = np.array(medium["sigma_t"]["to_world"].matrix)
-    np.testing.assert_allclose(grid[:3, :3], 2 * cube[:3, :3], rtol=1e-6)
-    np.testing.assert_allclose(grid[:3, 3], cube[:3, 3] - np.diag(cube)[:3], rtol=1e-6)
+    margin = 0.5 * min(scene.geometry(load_volume(scene).shape).spacing_xyz)
+    lo, hi = grid[:3, 3], grid[:3, 3] + np.diag(grid)[:3]
+    np.testing.assert_allclose(cube[:3, 3] - np.diag(cube)[:3], lo - margin, rtol=1e-6)
+    np.testing.assert_allclose(cube[:3, 3] + np.diag(cube)[:3], hi + margin, rtol=1e-6)
 
 
 def test_empty_medium_renders_black():
@@ -460,10 +464,20 @@ height = 32
 
 
 def test_cost_model_bricks_sparse_grids_with_dense_lumps_but_not_uniform_ones():
-    v = _sparse_with_dense_lump()
-    lump = np.where(v > 1, 8.0, 0.1 * v).astype(np.float32)
-    auto = plan_layout(lump, (1.0, 1.0, 1.0))
+    # A thin haze and, across air, a small dense lump: a split between them is air.
+    sigma = np.zeros((32, 32, 32), np.float32)
+    sigma[18:31, 18:31, 18:31] = 0.1
+    sigma[2:5, 2:5, 2:5] = 8.0
+    auto = plan_layout(sigma, (1.0, 1.0, 1.0))
     assert auto.brick_size is not None and auto.cost < 0.5 * auto.cost_unbricked
+    assert faces_are_air(sigma, auto.bricks, auto.crop_lo, auto.crop_hi)
+    # The same lump inside the haze: every split cuts the medium, so bricks would lose the gap's
+    # medium and the ray epsilon behind it; the automatic layout keeps one medium.
+    lump = np.where(_sparse_with_dense_lump() > 1, 8.0, 0.1 * _sparse_with_dense_lump())
+    cut = plan_layout(lump.astype(np.float32), (1.0, 1.0, 1.0))
+    assert cut.brick_size is None and len(cut.bricks) == 1
+    forced = plan_layout(lump.astype(np.float32), (1.0, 1.0, 1.0), bricks=8)
+    assert not faces_are_air(lump, forced.bricks, forced.crop_lo, forced.crop_hi)
     uniform = plan_layout(np.full((32, 32, 32), 0.5, np.float32), (1.0, 1.0, 1.0))
     assert uniform.brick_size is None and len(uniform.bricks) == 1
     # Bricks with nothing in them or their halo are left out.

@@ -1,0 +1,159 @@
+"""The Mitsuba reference against radiative-transfer closed forms (``tests/transport.py``).
+
+- Finite slabs, single scattering, oblique light and view, optical thickness 0.1 to 10, at the
+  scene's scale and shrunk ×0.001 (where the ray epsilon behind a null interface is a sizeable
+  optical depth: the air margin of ``reference/translate.py`` must keep it out of the medium).
+- A semi-infinite slab, every order: Chandrasekhar's H-function law at albedo 0.5 to 0.99, light
+  normal and at 60°.
+- Error bars at albedo 0.99: independent seeds agree within 3 combined σ and estimate the same
+  standard error (the roulette rule of ``reference.estimators.roulette``).
+
+Tolerance: 3 standard errors of the pooled pixels (the reference's own per-pixel error bars, which
+the third test checks), plus 1e-3 relative for what the closed forms leave out (the pixels'
+footprint on a finite lateral extent; the H-function's quadrature is good to 1e-12).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from transport import (
+    chandrasekhar_h,
+    semi_infinite_reflectance,
+    single_scattering_reflected,
+    single_scattering_transmitted,
+)
+
+from ivrom.scene import load_scene
+from reference import render_reference
+
+SIGMAS = 3.0
+MODEL_RTOL = 1e-3
+
+
+def _slab_scene(*, thickness_vox, lateral_vox, spacing, sigma_t, omega, d_l, d_v, extent, px):
+    sz, sl = spacing
+    return load_scene(
+        "slab",
+        [
+            f"volume.shape=[{thickness_vox},{lateral_vox},{lateral_vox}]",
+            f"volume.spacing=[{sz},{sl},{sl}]",
+            "transfer.values=[0.0,1.0]",
+            f"transfer.sigma_t=[0.0,{sigma_t}]",
+            f"transfer.albedo=[[{omega},{omega},{omega}],[{omega},{omega},{omega}]]",
+            f"light.direction=[{d_l[0]},{d_l[1]},{d_l[2]}]",
+            f"camera.direction=[{d_v[0]},{d_v[1]},{d_v[2]}]",
+            f"camera.width={px}",
+            f"camera.height={px}",
+            f"camera.extent={extent}",
+        ],
+    )
+
+
+def _pooled(result, estimator: str) -> tuple[float, float]:
+    """Mean of the red channel over the image and its standard error (pixels independent)."""
+    m = result.mean[estimator][..., 0].astype(np.float64)
+    e = result.stderr[estimator][..., 0].astype(np.float64)
+    return float(m.mean()), float(math.sqrt(np.mean(e**2) / m.size))
+
+
+def _direction(theta_deg: float, sign: float) -> tuple[float, float, float]:
+    t = math.radians(theta_deg)
+    return (math.sin(t), 0.0, sign * math.cos(t))
+
+
+# (light angle from the normal, view angle, light from behind): angles in the x-z plane.
+SLAB_GEOMETRIES = {
+    "light60": (60.0, 0.0, False),
+    "view60-light45": (-45.0, 60.0, False),
+    "behind-light30-view50": (30.0, -50.0, True),
+}
+
+
+#: Optical thicknesses. Lit from behind, the once-scattered light that gets through τ = 10 is
+#: ~1e-5 of the beam and a camera path reaches it with probability e^(−τ/μ) ≈ 2e-7: no estimator
+#: of finite samples sees it, so that case stops at τ = 3.
+SLAB_CASES = [
+    (g, tau)
+    for g in SLAB_GEOMETRIES
+    for tau in ((0.1, 1.0, 3.0) if SLAB_GEOMETRIES[g][2] else (0.1, 1.0, 10.0))
+]
+
+
+@pytest.mark.parametrize("scale", [1.0, 1e-3], ids=["unit", "x0.001"])
+@pytest.mark.parametrize(("geometry", "tau"), SLAB_CASES)
+def test_reference_single_scattering_of_finite_slabs(geometry, tau, scale):
+    theta_l, theta_v, behind = SLAB_GEOMETRIES[geometry]
+    thickness = 8.0
+    d_l = _direction(theta_l, 1.0 if behind else -1.0)
+    d_v = _direction(theta_v, -1.0)
+    mu0, mu = abs(d_l[2]), abs(d_v[2])
+    omega = 0.8
+    # Wide enough that every light and view path through the imaged columns stays inside.
+    scene = _slab_scene(
+        thickness_vox=8,
+        lateral_vox=16,
+        spacing=(scale * thickness / 8, scale * 4.0),
+        sigma_t=tau / (thickness * scale),
+        omega=omega,
+        d_l=d_l,
+        d_v=d_v,
+        extent=scale * 4.0,
+        px=4,
+    )
+    r = render_reference(scene, spp=4096, passes=8, seed=3, max_depth=2, progress=False)
+    p = 1.0 / (4.0 * math.pi)
+    form = single_scattering_transmitted if behind else single_scattering_reflected
+    expected = form(tau, omega, p, mu0, mu)
+    mean, se = _pooled(r, "single")
+    assert abs(mean - expected) <= SIGMAS * se + MODEL_RTOL * expected, (mean, expected, se)
+
+
+def _semi_infinite(omega: float, mu0: float):
+    # 200 mean free paths deep and 400 wide: at albedo 0.99 the diffusion length is 5.8 mfp.
+    return _slab_scene(
+        thickness_vox=8,
+        lateral_vox=8,
+        spacing=(25.0, 50.0),
+        sigma_t=1.0,
+        omega=omega,
+        d_l=_direction(60.0 if mu0 < 1 else 0.0, -1.0),
+        d_v=(0.0, 0.0, -1.0),
+        extent=40.0,
+        px=4,
+    )
+
+
+def test_h_function_moment_identity():
+    # ∫₀¹ H dμ = 2 (1 − √(1 − ω)) / ω (Chandrasekhar 1960, §39): the quadrature is converged.
+    for omega in (0.5, 0.9, 0.99):
+        H = chandrasekhar_h(omega)
+        assert H.moment0 == pytest.approx(2 * (1 - math.sqrt(1 - omega)) / omega, rel=1e-12)
+
+
+@pytest.mark.parametrize("mu0", [1.0, 0.5], ids=["normal", "light60"])
+@pytest.mark.parametrize("omega", [0.5, 0.9, 0.99])
+def test_reference_multiple_follows_the_h_function_law(omega, mu0):
+    scene = _semi_infinite(omega, mu0)
+    r = render_reference(scene, spp=4096, passes=16, seed=1, progress=False)
+    expected = semi_infinite_reflectance(omega, math.cos(math.acos(mu0)), 1.0)
+    mean, se = _pooled(r, "multiple")
+    assert abs(mean - expected) <= SIGMAS * se + MODEL_RTOL * expected, (mean, expected, se)
+
+
+#: Two standard-error estimates from 16 passes × 16 pixels (240 degrees of freedom) scatter by
+#: about 1/√(2·240) = 4.6 % each; ±25 % is five of their combined deviations.
+STDERR_RATIO_TOLERANCE = 0.25
+
+
+def test_reference_error_bars_hold_at_albedo_099():
+    scene = _semi_infinite(0.99, 1.0)
+    runs = [
+        _pooled(render_reference(scene, spp=4096, passes=16, seed=s, progress=False), "multiple")
+        for s in (10, 11)
+    ]
+    (m0, e0), (m1, e1) = runs
+    assert abs(m0 - m1) <= SIGMAS * math.hypot(e0, e1)
+    assert abs(e1 / e0 - 1.0) <= STDERR_RATIO_TOLERANCE
