@@ -1,6 +1,6 @@
 """``ivrom bench``: what IVROM's speed buys, measured side by side on this machine.
 
-Sections of ``bench.json`` (DESIGN.md §7 for the anchors):
+Sections of ``bench.json`` (docs/design.md §7 for the anchors):
 
 - ``paper_workload``: the seed's Table 1 case, a 512×512×377 12-bit phantom at 512², 12 views
   (α = −90°, β = 0°, 30°, …, 330°): preprocessing, per-frame seconds for ``blinn-phong``,
@@ -16,7 +16,7 @@ Sections of ``bench.json`` (DESIGN.md §7 for the anchors):
 
 Every ratio is measured in one run with its two sides alternated, repeated (min and median kept):
 the machine is shared and noisy. Mitsuba timings exclude JIT compilation (a warm-up render at the
-same settings first) and force evaluation before the clock stops (DESIGN.md §4).
+same settings first) and force evaluation before the clock stops (docs/design.md §4).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """``ivrom calibrate``: fit IVROM's free parameters to Mitsuba's multiple scattering.
 
 The paper sets IVROM's weights by hand. Here they are fitted to physics: the ``ivrom`` model
-against the reference's ``multiple`` estimator (DESIGN.md §5, the "overall" row) on a few
+against the reference's ``multiple`` estimator (docs/design.md §5, the "overall" row) on a few
 training views, then scored on held-out views, so that what is left of the error is the model's
 form rather than its parameters.
 
@@ -143,7 +143,7 @@ BLINN_PHONG_KEYS = ("ivrom.w_direct", "ivrom.specular_exponent")
 
 @dataclass(frozen=True)
 class View:
-    """One camera of a training or test set: the paper's angles, degrees (DESIGN.md §1)."""
+    """One camera of a training or test set: the paper's angles, degrees (docs/design.md §1)."""
 
     alpha_deg: float
     beta_deg: float

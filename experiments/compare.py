@@ -1,6 +1,6 @@
 """The comparator: IVROM's decomposed approximations scored against Mitsuba, with noise floors.
 
-DESIGN.md §5: each row pairs one IVROM model with the Mitsuba estimator it approximates.
+docs/design.md §5: each row pairs one IVROM model with the Mitsuba estimator it approximates.
 
 | row           | IVROM                   | reference estimator   |
 |---------------|-------------------------|-----------------------|
@@ -208,7 +208,8 @@ def compare(
         seed=seed,
         max_depth=max_depth,
     )
-    prepared = prepare(scene)
+    # A refined level (ivrom.refine > 1) prepares its own finer volume inside render().
+    prepared = prepare(scene) if scene.ivrom.refine == 1 else None
     absorption = render(scene, "absorption", prepared=prepared).image
     if mask is None:
         mask = medium_mask(absorption, ref.mean["multiple"])
@@ -242,5 +243,5 @@ def compare(
         rows=tuple(results),
         mask=mask,
         versions=_versions(),
-        preprocess_s=prepared.seconds,
+        preprocess_s=prepared.seconds if prepared is not None else 0.0,
     )

@@ -224,7 +224,7 @@ def _ball(n: int = 12) -> np.ndarray:
 
 
 def _slab_forms(a: float, e: float, sigma: float, depth: float) -> tuple[float, float]:
-    """Closed forms (float64) for a homogeneous slab lit head-on (DESIGN.md §2): absorption
+    """Closed forms (float64) for a homogeneous slab lit head-on (docs/design.md §2): absorption
     ``a E p (1 − e^{−σD})`` and shadowed single scattering ``a E p (1 − e^{−2σD}) / 2``."""
     p = _iso()
     return a * e * p * -math.expm1(-sigma * depth), a * e * p * -math.expm1(-2 * sigma * depth) / 2
@@ -447,7 +447,7 @@ def _tie547(ctx: StressContext) -> Check:
 def _light_tie(ctx: StressContext) -> Check:
     # The view stays near −z; the light crosses the x/z tie, where `auto` switches from the
     # interleaved buffer to the light volume: the jump must stay within the interpolation error
-    # (DESIGN.md §3: where both methods apply they agree to interpolation error).
+    # (docs/design.md §3: where both methods apply they agree to interpolation error).
     eps = 1e-6
     s = ctx.scene(
         _blobs(),
@@ -507,7 +507,7 @@ def _light_cases(ctx: StressContext) -> Check:
     )
     a, p = 0.8, _iso()
     devs = []
-    # Equal to the view (head-on): the closed form of DESIGN.md §2.
+    # Equal to the view (head-on): the closed form of docs/design.md §2.
     got = ctx.render_all(s)["direct"]
     devs.append(_rel(got, _slab_forms(a, 1.0, sigma, n)[1]))
     # Exactly opposite the viewer: T_v T_l = e^{−σD} at every depth, so L = a E p σ D e^{−σD}.

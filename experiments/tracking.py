@@ -1,6 +1,6 @@
 """The tracking study: how well IVROM's parts follow Mitsuba's estimators across a sweep.
 
-For each IVROM part (DESIGN.md §5: the shadow term and the direct model against single
+For each IVROM part (docs/design.md §5: the shadow term and the direct model against single
 scattering, the indirect buffer against multiple-only scattering, the whole model against
 multiple scattering) and each finished point of a sweep, ``results.jsonl`` holds two energies:
 the mean luminance over the medium's pixels of the IVROM image and of the matching Mitsuba

@@ -2,7 +2,7 @@
 
 Everything here runs once per volume and transfer function, before any view: pre-classified
 Shear-Warp resamples these per-voxel quantities, exactly as Mitsuba's gridvolumes interpolate
-the same σ_t and albedo grids (DESIGN.md §1).
+the same σ_t and albedo grids (docs/design.md §1).
 """
 
 from __future__ import annotations
@@ -146,8 +146,8 @@ def shading_factor(
 
     Li et al. 2008, eq. (8): ``p_D = |N·ω'| + |N·h|^n`` with ``h = (ω + ω')/|ω + ω'|``, ω' towards
     the light and ω towards the viewer. Eq. (8) is not normalized like a phase function; it is
-    used as printed and the comparison measures what that costs (DESIGN.md §6). Where the gradient
-    vanishes the normal is undefined, but there ``w = 0`` and the factor is 1.
+    used as printed and the comparison measures what that costs (docs/design.md §6). Where the
+    gradient vanishes the normal is undefined, but there ``w = 0`` and the factor is 1.
 
     Parameters
     ----------
@@ -447,7 +447,7 @@ class AxisLayout:
     Arrays are indexed ``[k, (channel,) j, i]`` with ``k`` the principal axis in increasing
     array order (a flipped view walks ``k`` backwards), padded by one voxel on every side of
     ``j`` and ``i``: σ_t falls to zero in the pad, colours and gradients keep their edge values
-    (Mitsuba clamps grid lookups to the edge voxels inside its box, DESIGN.md §4). Channels are
+    (Mitsuba clamps grid lookups to the edge voxels inside its box, docs/design.md §4). Channels are
     built on first use and only for what a model needs; the in-plane resolution may be reduced
     by an integer factor (``intermediate_scale``), averaging ``m × m`` blocks.
 
@@ -520,11 +520,14 @@ def build_layout(
     axis: int,
     storage: str = "float32",
     threads: int = 1,
+    classified: Classified | None = None,
 ) -> AxisLayout:
     """Classify ``v`` into the layout of principal world axis ``axis`` (no gradients yet).
 
     Works in chunks of ``k`` slices, on ``threads`` threads, so no whole-volume temporary beyond
-    the layout exists.
+    the layout exists. ``classified`` (σ_t and albedo already per voxel, ``[z, y, x]``) replaces
+    the transfer function: a refined level's field (:mod:`ivrom.refinement`) is interpolated from
+    the classified coarse voxels, not classified from interpolated values.
     """
     dtype = STORAGE[storage]
     world_axes = (axis, *[w for w in (2, 1, 0) if w != axis])
@@ -534,6 +537,9 @@ def build_layout(
     spacing_xyz = tuple(spacing_zyx[::-1])
     spacing_kji = tuple(float(spacing_xyz[w]) for w in world_axes)
     table = transfer_table(transfer)
+    if classified is not None:
+        sigma_a = np.transpose(classified.sigma_t, perm)
+        albedo_a = np.transpose(classified.albedo, (*perm, 3))
     sigma = np.zeros((nk, nj + 2, ni + 2), dtype=dtype)
     albedo = np.empty((nk, 3, nj + 2, ni + 2), dtype=dtype)
     bounds = np.full((nk, 4), -1, dtype=np.int64)
@@ -543,10 +549,15 @@ def build_layout(
 
     def chunk(k0: int) -> None:
         k1 = min(k0 + step, nk)
-        ch = evaluate_transfer(table, _slices(va, k0, k1))
-        sigma[k0:k1, 1:-1, 1:-1] = as_storage(ch[..., 0], dtype)
-        albedo[k0:k1, :, 1:-1, 1:-1] = as_storage(np.moveaxis(ch[..., 1:], -1, 1), dtype)
-        _occupancy(ch[..., 0] > 0, bounds[k0:k1], row_cols[k0:k1])
+        if classified is None:
+            ch = evaluate_transfer(table, _slices(va, k0, k1))
+            sig, alb = ch[..., 0], ch[..., 1:]
+        else:
+            sig = np.ascontiguousarray(sigma_a[k0:k1], dtype=np.float32)
+            alb = np.ascontiguousarray(albedo_a[k0:k1], dtype=np.float32)
+        sigma[k0:k1, 1:-1, 1:-1] = as_storage(sig, dtype)
+        albedo[k0:k1, :, 1:-1, 1:-1] = as_storage(np.moveaxis(alb, -1, 1), dtype)
+        _occupancy(sig > 0, bounds[k0:k1], row_cols[k0:k1])
 
     _run_chunks(chunk, range(0, nk, step), threads)
     _pad_edges(albedo)

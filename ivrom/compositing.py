@@ -116,8 +116,8 @@ class ViewTerms:
 def shadow_factor(tau_v: np.ndarray, rho: float, from_behind: bool) -> np.ndarray:
     """Emission of a homogeneous slab lit by its entering light, per unit ``a L_g I_pre``.
 
-    DESIGN.md §2: with view and light optical depths ``τ_v`` and ``τ_l = ρ τ_v`` through the slab,
-    integrating the light's attenuation inside it gives, for a light on the viewer's side,
+    docs/design.md §2: with view and light optical depths ``τ_v`` and ``τ_l = ρ τ_v`` through the
+    slab, integrating the light's attenuation inside it gives, for a light on the viewer's side,
     ``(1 − e^{−(τ_v + τ_l)}) τ_v / (τ_v + τ_l)`` and, for a light entering from the back,
     ``τ_v (e^{−τ_l} − e^{−τ_v}) / (τ_v − τ_l)``. Both are exact for piecewise-constant media;
     the paper's eq. (16) uses ``α_v = 1 − e^{−τ_v}`` instead.
@@ -325,7 +325,7 @@ def _band(source, st: _Slab, band, out, model: SlabModel, light, direct: bool) -
         vals["direct"] = (ch["albedo"], ch.get("shade")) if direct else None
         vals["indirect"] = (ch["albedo"], ch["w_i"]) if "w_i" in ch else None
     else:
-        # Pre-classified: colours per voxel first, then interpolated (DESIGN.md §1).
+        # Pre-classified: colours per voxel first, then interpolated (docs/design.md §1).
         ch = _colours(ch, direct)
         if st.w > 0:
             w = np.float32(st.w)

@@ -1,7 +1,7 @@
 """Float32 EXR files with the OpenEXR package: lossless (ZIP), JSON provenance in the header.
 
 Python floats in EXR headers are stored as 32-bit, so provenance travels as one JSON string
-attribute (DESIGN.md §7). ZIP compression keeps the files readable by ``mi.Bitmap`` too.
+attribute (docs/design.md §7). ZIP compression keeps the files readable by ``mi.Bitmap`` too.
 """
 
 from __future__ import annotations

@@ -2,7 +2,7 @@
 
 Arrays are indexed ``[z, y, x]``; world points and directions are ``(x, y, z)``. The volume's box
 is centred at the world origin and voxel ``(k, j, i)`` has its centre at
-``box_min + ((i + 1/2) sx, (j + 1/2) sy, (k + 1/2) sz)`` (DESIGN.md §1). The camera is
+``box_min + ((i + 1/2) sx, (j + 1/2) sy, (k + 1/2) sz)`` (docs/design.md §1). The camera is
 orthographic: pixel (row 0, col 0) is the top-left, pixel centres sit at half-integers, pixels are
 square, and the visible width is ``extent`` world units.
 
@@ -171,7 +171,7 @@ def make_view(
 ) -> View:
     """Build the image-plane basis for a ray direction.
 
-    ``up`` defaults to +y, or +z when ``d_v`` is parallel to y (DESIGN.md §1).
+    ``up`` defaults to +y, or +z when ``d_v`` is parallel to y (docs/design.md §1).
     """
     d_v = np.asarray(d_v, dtype=float)
     d_v = d_v / np.linalg.norm(d_v)
@@ -195,7 +195,7 @@ def mitsuba_transforms(view: View, geometry: VolumeGeometry) -> dict[str, np.nda
     - ``cube``: Mitsuba's ``cube`` spans ``[-1, 1]^3``; scaled to the volume's box.
     - ``grid``: a ``gridvolume`` spans the unit cube ``[0, 1]^3`` and is indexed
       ``[z, y, x, channel]``, cell-centred: mapped onto the same box, so its voxel centres are
-      IVROM's (DESIGN.md §4).
+      IVROM's (docs/design.md §4).
 
     Returns
     -------

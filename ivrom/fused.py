@@ -526,7 +526,7 @@ def _composite_slab(
                         for m in range(n):
                             wgt[m] *= alpha[m]
                     elif not behind:
-                        # DESIGN.md §2: (1 − e^{−(1 + ρ)τ}) / (1 + ρ), the light attenuated in-slab.
+                        # docs/design.md §2: (1 − e^{−(1 + ρ)τ}) / (1 + ρ), attenuated in-slab.
                         c_rho = np.float32(-1.0) / (one + rho)
                         for m in range(n):
                             wgt[m] *= _expm1(nt[m] * (one + rho)) * c_rho

@@ -1,6 +1,6 @@
 """The light: direct transmittance and IVROM's blurred indirect buffer, carried slab to slab.
 
-Both live in the light's own sheared frame (DESIGN.md §3), as VolPack's shadow buffer does:
+Both live in the light's own sheared frame (docs/design.md §3), as VolPack's shadow buffer does:
 each slab is resampled into the buffer once (its attenuation) and the buffer is read once per
 slab (the light reaching its samples), so interpolation error never accumulates. Two users:
 

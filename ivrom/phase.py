@@ -1,4 +1,4 @@
-"""Phase functions at the image's one scattering angle (DESIGN.md §2)."""
+"""Phase functions at the image's one scattering angle (docs/design.md §2)."""
 
 from __future__ import annotations
 

@@ -1,9 +1,9 @@
 """sRGB previews of physical radiance images.
 
 Exposure: a radiance ``L`` is shown as ``L / L_white · 2^stops``, where ``L_white = max(E) p(θ)``
-is what an opaque white emitter lit by the light would give (DESIGN.md §2's ``L_g``). So 1 means
-"as bright as a white opaque surface", whatever the irradiance or phase function, and images of
-the same scene share one exposure. The result is encoded with colour-science's sRGB transfer
+is what an opaque white emitter lit by the light would give (docs/design.md §2's ``L_g``). So 1
+means "as bright as a white opaque surface", whatever the irradiance or phase function, and images
+of the same scene share one exposure. The result is encoded with colour-science's sRGB transfer
 function (IEC 61966-2-1), clipped to [0, 1] and written as 8-bit PNG.
 """
 

@@ -9,7 +9,7 @@
 - ``indirect``: eqs. (12)–(15), (19)–(20): the blurred indirect buffer alone;
 - ``ivrom``: direct + indirect.
 
-Every model scales its emission by ``L_g = E p(θ)`` (DESIGN.md §2), so radiances are physical
+Every model scales its emission by ``L_g = E p(θ)`` (docs/design.md §2), so radiances are physical
 and comparable with Mitsuba's.
 
 Two engines composite the slabs (``ivrom.engine``): ``fused`` (:mod:`ivrom.fused`, compiled
@@ -22,18 +22,20 @@ from __future__ import annotations
 
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from ivrom.classification import (
     STORAGE,
     AxisLayout,
+    Classified,
     TransferTable,
     add_gradients,
     as_float32,
     as_storage,
     build_layout,
+    classify,
     coarsen_layout,
     slice_shading,
     transfer_table,
@@ -53,6 +55,7 @@ from ivrom.fused import (
 from ivrom.light import LightPropagator, LightVolume, _bracket, _union, light_volume
 from ivrom.phase import cos_scattering_angle, phase_value
 from ivrom.presets import resolve_transfer
+from ivrom.refinement import block_mean, refine_field
 from ivrom.scene import Scene, Transfer
 from ivrom.shearwarp import ImagePlane, factorize, sample_positions, warp
 from ivrom.volume import load_volume, volume_spacing
@@ -64,6 +67,7 @@ __all__ = [
     "Rendering",
     "choose_light_mode",
     "prepare",
+    "prepare_refined",
     "prepare_view",
     "render",
 ]
@@ -114,12 +118,15 @@ class Prepared:
         :class:`~ivrom.fused.AxisVolume` by axis: the fused engine's per-axis layout.
     seconds : float
         Wall time spent preparing so far.
+    classified : Classified, optional
+        σ_t and albedo per voxel, given instead of the transfer function (a refined level).
     """
 
     v: np.ndarray
     transfer: Transfer
     geometry: VolumeGeometry
     spacing: tuple[float, float, float]
+    classified: Classified | None = None
     layouts: dict = field(default_factory=dict)
     light_volumes: dict = field(default_factory=dict)
     volumes: dict = field(default_factory=dict)
@@ -168,7 +175,9 @@ class Prepared:
         workers = resolve_threads(threads)
         base = self.layouts.get((axis, storage, 1))
         if base is None:
-            base = build_layout(self.v, self.transfer, self.spacing, axis, storage, workers)
+            base = build_layout(
+                self.v, self.transfer, self.spacing, axis, storage, workers, self.classified
+            )
             self.layouts[(axis, storage, 1)] = base
         if gradients and base.grad is None:
             add_gradients(base, workers)
@@ -241,6 +250,56 @@ def prepare(scene: Scene) -> Prepared:
     return prepared
 
 
+def prepare_refined(scene: Scene, m: int) -> Prepared:
+    """:func:`prepare` at refinement level ``m`` (:mod:`ivrom.refinement`): the voxels ``m×``
+    finer per axis, σ_t and albedo interpolated from the classified coarse voxels (cached)."""
+    coarse = prepare(scene)
+    key = ("refined", id(coarse.v), coarse.transfer, coarse.spacing, m)
+    hit = _PREPARED.get(key)
+    if hit is not None:
+        return hit
+    t0 = time.perf_counter()
+    cls = classify(coarse.v, coarse.transfer)
+    fine = Classified(
+        sigma_t=refine_field(cls.sigma_t, m),
+        albedo=refine_field(cls.albedo, m),
+        sigma_i=np.empty(0, np.float32),
+    )
+    v = refine_field(coarse.v, m)
+    spacing = tuple(s / m for s in coarse.spacing)
+    geometry = VolumeGeometry(shape_zyx=v.shape, spacing_zyx=spacing)
+    prepared = Prepared(
+        v=v, transfer=coarse.transfer, geometry=geometry, spacing=spacing, classified=fine
+    )
+    prepared.seconds = coarse.seconds + time.perf_counter() - t0
+    _PREPARED[key] = prepared
+    return prepared
+
+
+def _render_refined(scene: Scene, model: str, fast: FastPaths | None, progress) -> Rendering:
+    """``render`` at ``ivrom.refine = m > 1``: the refined volume on an ``m×`` finer pixel grid
+    with the NumPy engine, each output pixel the mean of its ``m × m`` fine pixels."""
+    m = scene.ivrom.refine
+    prepared = prepare_refined(scene, m)
+    coarse_geometry = prepare(scene).geometry
+    camera = replace(
+        scene.camera,
+        width=scene.camera.width * m,
+        height=scene.camera.height * m,
+        extent=scene.view(coarse_geometry).extent,
+    )
+    ivrom = replace(scene.ivrom, refine=1, engine="numpy")
+    volume = replace(scene.volume, shape=prepared.v.shape, spacing=prepared.spacing)
+    fine = scene.replace(camera=camera, ivrom=ivrom, volume=volume)
+    r = render(fine, model, prepared=prepared, progress=progress, fast=fast)
+    return replace(
+        r,
+        image=block_mean(r.image, m),
+        direct=block_mean(r.direct, m),
+        indirect=block_mean(r.indirect, m),
+    )
+
+
 def choose_light_mode(scene: Scene, geometry: VolumeGeometry) -> str:
     """``interleaved`` when the light shares the view's principal axis, else ``volume``.
 
@@ -290,6 +349,10 @@ def render(
     """
     if model not in MODELS:
         raise InputError(f"unknown model {model!r} (choose from {', '.join(MODELS)})")
+    if scene.ivrom.refine > 1:
+        if prepared is not None:
+            raise InputError("render: ivrom.refine > 1 prepares its own refined volume")
+        return _render_refined(scene, model, fast, progress)
     fast = fast or FastPaths()
     prepared = prepared or prepare(scene)
     pre_before = prepared.seconds
@@ -370,7 +433,7 @@ def render(
 
 
 def _finish(scene, model, prepared, inter, plane, fac, view, m, light_mode, t0, pre_before):
-    """Warp the intermediate image and scale it by ``L_g = E p(θ)`` (DESIGN.md §2)."""
+    """Warp the intermediate image and scale it by ``L_g = E p(θ)`` (docs/design.md §2)."""
     d_v, d_l = view.d_v, scene.light_direction
     img = warp(inter[:6], plane, fac, prepared.geometry, view, scale=m)
     l_g = np.asarray(scene.light.irradiance, dtype=np.float32) * np.float32(

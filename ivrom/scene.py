@@ -37,6 +37,8 @@ __all__ = [
 ]
 
 _MAX_PIXELS_PER_AXIS = 16384
+#: ivrom.refine: the level of :mod:`ivrom.refinement` (m³ the voxels).
+_MAX_REFINE = 8
 #: The reference needs this many passes for its standard errors; equals
 #: ``reference.estimators.MIN_PASSES`` (a test checks), kept here so the scene format does not
 #: import the renderer.
@@ -118,7 +120,7 @@ class IvromSettings:
     Attributes
     ----------
     w_direct, w_indirect : float
-        Factors on ``w_D ∝ |∇v| / max|∇v|`` and ``w_I ∝ v / max v`` (DESIGN.md §6); 0 turns the
+        Factors on ``w_D ∝ |∇v| / max|∇v|`` and ``w_I ∝ v / max v`` (docs/design.md §6); 0 turns the
         surface or the indirect scattering off.
     specular_exponent : float
         ``n`` of eq. (8).
@@ -126,7 +128,7 @@ class IvromSettings:
         ``interleaved`` (per-slice light buffer), ``volume`` (light volume along the light's own
         principal axis) or ``auto``.
     shadow : str
-        ``exact``: the light's attenuation integrated inside each slab (DESIGN.md §2);
+        ``exact``: the light's attenuation integrated inside each slab (docs/design.md §2);
         ``paper``: eq. (16) as printed, lighting the slab with the light before it.
     indirect_post : bool
         Eq. (20) as printed multiplies by both ``I_post`` and ``I_a``; ``False`` drops ``I_post``.
@@ -150,6 +152,11 @@ class IvromSettings:
         (:mod:`ivrom.fused`); ``numpy``: whole-window array passes over classified layouts
         (:mod:`ivrom.compositing`). The same image to float32 rounding; ``intermediate_scale``
         below 1 always uses ``numpy``.
+    refine : int
+        Refinement level ``m ≥ 1`` of every discretization together (:mod:`ivrom.refinement`):
+        the medium resampled ``m×`` finer on the field Mitsuba interpolates, slabs ``1/m`` as
+        thick, an ``m×`` finer image box-filtered into each pixel. Cost ≈ ``m³``; levels above 1
+        render with the ``numpy`` engine. ``ivrom converge`` compares the levels.
     """
 
     w_direct: float = 1.0
@@ -164,6 +171,7 @@ class IvromSettings:
     intermediate_scale: float = 1.0
     threads: int = 0
     engine: str = "fused"
+    refine: int = 1
 
 
 @dataclass(frozen=True)
@@ -461,6 +469,15 @@ def _validate(s: Scene) -> None:
         )
     if not 0 <= iv.threads <= 256:
         raise InputError("scene: ivrom.threads must be in 0..256 (0 = one per CPU)")
+    if not 1 <= iv.refine <= _MAX_REFINE:
+        raise InputError(f"scene: ivrom.refine must be an integer in 1..{_MAX_REFINE}")
+    if iv.refine > 1 and iv.intermediate_scale != 1.0:
+        raise InputError("scene: ivrom.refine > 1 needs ivrom.intermediate_scale = 1")
+    for key in ("width", "height"):
+        if getattr(c, key) * iv.refine > _MAX_PIXELS_PER_AXIS:
+            raise InputError(
+                f"scene: camera.{key} × ivrom.refine must be at most {_MAX_PIXELS_PER_AXIS}"
+            )
     _validate_reference(s.reference)
 
 

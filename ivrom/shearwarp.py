@@ -111,7 +111,7 @@ def factorize(
     """Slice frame for a unit world direction (Lacroute 1994).
 
     The principal axis is the one with the largest ``|component|`` of the direction in voxel-scaled
-    coordinates (DESIGN.md §3), unless ``axis`` forces one; ``k`` is flipped so the direction
+    coordinates (docs/design.md §3), unless ``axis`` forces one; ``k`` is flipped so the direction
     travels towards larger ``k``.
     """
     d_xyz = np.asarray(d_xyz, dtype=float)

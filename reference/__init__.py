@@ -9,7 +9,7 @@ choose_variant(requested=None) -> str;  activate(variant, threads=None)
 to_mitsuba_dict(scene, ...) -> dict;  translate(scene, ...) -> Translation;  plan_layout(...)
 write_reference_exr(path, result);  read_reference_exr(path) -> ReferenceResult
 
-See DESIGN.md §4 for the facts this builds on.
+See docs/design.md §4 for the facts this builds on.
 """
 
 from reference.variant import configure_llvm_path

@@ -1,6 +1,6 @@
 """Mitsuba estimators of the scene's radiance, with per-pixel error bars.
 
-Three estimators (``docs/design.md``, "The reference"): *single* scattering is ``volpath`` with
+Three estimators (docs/design.md §4): *single* scattering is ``volpath`` with
 ``max_depth = 2`` (camera ray → one scattering event → light), *multiple* is every order (the path
 depth and Russian roulette chosen by :func:`roulette`), and *multiple_only* is their difference.
 Single and multiple are rendered with the same seed in each pass, so their paths agree up to the
@@ -83,7 +83,7 @@ def roulette(
     standard errors differed 2–3×. There roulette is switched off (``rr_depth = max_depth``) and
     the depth capped at ``n = ceil(ln(TRUNCATION_WEIGHT) / ln(albedo_max))`` bounces, clipped to
     ``[MIN_CAPPED_DEPTH, MAX_CAPPED_DEPTH]``: no path beyond it carries more than that weight.
-    Measured there (``docs/design.md``, "The reference"): seeds agree and their standard errors
+    Measured there (docs/design.md §4.2): seeds agree and their standard errors
     within a few per cent, Chandrasekhar's H-function law holds, and at equal error it is cheaper.
 
     Parameters
@@ -104,7 +104,10 @@ def roulette(
     if albedo_max <= RR_SURVIVAL_CAP:
         return max_depth, MITSUBA_RR_DEPTH, "albedo <= 0.95: Mitsuba's roulette from depth 5"
     if max_depth == -1:
-        n = math.ceil(math.log(TRUNCATION_WEIGHT) / math.log(albedo_max)) if albedo_max < 1 else 0
+        if albedo_max < 1.0:
+            n = math.ceil(math.log(TRUNCATION_WEIGHT) / math.log(albedo_max))
+        else:
+            n = MAX_CAPPED_DEPTH
         max_depth = int(min(max(n, MIN_CAPPED_DEPTH), MAX_CAPPED_DEPTH))
         rule = f"albedo > 0.95: no roulette, depth cap {max_depth} (albedo_max^cap <= 1e-4)"
     else:
@@ -224,7 +227,7 @@ class _Accumulator:
 
 def _render(mi, mi_scene, integrator, spp: int, seed: int) -> np.ndarray:
     """One ``mi.render`` call, evaluated: on llvm/cuda ``mi.render`` is lazy, and ``np.array``
-    forces the kernel to run before the clock stops (DESIGN.md §4)."""
+    forces the kernel to run before the clock stops (docs/design.md §4)."""
     return np.array(
         mi.render(mi_scene, integrator=integrator, spp=spp, seed=seed), dtype=np.float64
     )

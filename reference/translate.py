@@ -1,12 +1,12 @@
 """Scene → Mitsuba 3 scene dict: sensor, directional light, and the medium as null-BSDF cubes.
 
 The camera and the volume's box go through :func:`ivrom.frames.mitsuba_transforms`, the one tested
-conversion between IVROM's frames and Mitsuba's. The medium is classified per voxel (DESIGN.md §1)
-into two ``gridvolume`` s, ``sigma_t`` (one channel, 1 / world unit) and ``albedo`` (RGB), inside a
-``heterogeneous`` medium.
+conversion between IVROM's frames and Mitsuba's. The medium is classified per voxel
+(docs/design.md §1) into two ``gridvolume`` s, ``sigma_t`` (one channel, 1 / world unit) and
+``albedo`` (RGB), inside a ``heterogeneous`` medium.
 
 Mitsuba 3.9 tracks a heterogeneous medium with one majorant, ``scale × max σ_t``, over the grid's
-whole box (DESIGN.md §4), so the layout here skips what the scene does not need:
+whole box (docs/design.md §4), so the layout here skips what the scene does not need:
 
 - *crop*: the box shrinks to the voxels with σ_t > 0 plus one voxel of margin. Whole voxels are cut,
   so the cropped grid's voxel centres are the original's; the margin voxels have σ_t = 0, so the
@@ -19,7 +19,7 @@ whole box (DESIGN.md §4), so the layout here skips what the scene does not need
   4.6 σ, on a 16³ slab of optical depth 1.6 scaled ×0.001). Mitsuba's heterogeneous medium samples
   collisions only inside its grid's box (``intersect_aabb`` of σ_t), so the margin is air and the
   field inside the box is unchanged; measured: the same slab within 0.3 σ at every scale, and no
-  black pixels at optical depth 160 (``docs/design.md``, "The reference").
+  black pixels at optical depth 160 (docs/design.md §4.1).
 - *bricks*: the cropped region is split into cubes of ``b³`` voxels, each a null-BSDF cube with its
   own medium and majorant; bricks whose field is zero everywhere are left out. Each brick's grid
   holds its own voxels plus a one-voxel halo, so that trilinear lookups near its faces blend with
@@ -444,7 +444,7 @@ def box_matrices(
 
 def integrator_dict(integrator: str, max_depth: int, rr_depth: int = 5) -> dict[str, Any]:
     """The integrator's dict: ``max_depth = 2`` is single scattering, ``-1`` unbounded with
-    Russian roulette from ``rr_depth`` on (DESIGN.md §4)."""
+    Russian roulette from ``rr_depth`` on (docs/design.md §4)."""
     if integrator not in INTEGRATORS:
         raise InputError(
             f"--integrator must be one of {', '.join(INTEGRATORS)}, got {integrator!r}"
@@ -530,7 +530,7 @@ def translate(
                 "width": int(view.width),
                 "height": int(view.height),
                 # Box filter and float32: a pixel is the mean radiance over its square, as in
-                # IVROM; hdrfilm's defaults are a Gaussian filter and float16 (DESIGN.md §4).
+                # IVROM; hdrfilm's defaults are a Gaussian filter and float16 (docs/design.md §4).
                 "rfilter": {"type": "box"},
                 "pixel_format": "rgb",
                 "component_format": "float32",

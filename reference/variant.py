@@ -1,6 +1,6 @@
 """Which Mitsuba variant runs the reference, decided without crashing this process.
 
-DESIGN.md §4: ``cuda_ad_rgb`` where a GPU works, else ``llvm_ad_rgb`` where drjit accepts the
+docs/design.md §4: ``cuda_ad_rgb`` where a GPU works, else ``llvm_ad_rgb`` where drjit accepts the
 system's libLLVM, else ``scalar_rgb``. A libLLVM that drjit rejects can *abort* the process
 (LLVM 15: "Cannot select … fminimum") instead of raising, so each JIT variant is tried once in a
 child process that renders a tiny heterogeneous medium, and the answer is cached: in this process
@@ -35,7 +35,7 @@ __all__ = [
     "probe_variant",
 ]
 
-#: Preference order (DESIGN.md §4).
+#: Preference order (docs/design.md §4).
 VARIANTS: tuple[str, ...] = ("cuda_ad_rgb", "llvm_ad_rgb", "scalar_rgb")
 
 _LLVM_ENV = "DRJIT_LIBLLVM_PATH"
@@ -253,7 +253,7 @@ def activate(variant: str, threads: int | None = None):
     """Set the Mitsuba variant (once; again only if a different one is asked for) and the DrJit
     thread count, and return the ``mitsuba`` module.
 
-    ``dr.set_thread_count`` is the only knob: DrJit ignores ``OMP_NUM_THREADS`` (DESIGN.md §4).
+    ``dr.set_thread_count`` is the only knob: DrJit ignores ``OMP_NUM_THREADS`` (docs/design.md §4).
 
     Raises
     ------

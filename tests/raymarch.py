@@ -3,7 +3,7 @@
 No Shear-Warp, no slices, no light buffers: for every pixel, march the camera ray in small steps
 through the trilinearly interpolated σ_t grid (cell-centred, clamped inside the box, zero
 outside, as Mitsuba's gridvolume), and at every step march again towards the light. It evaluates
-DESIGN.md §2's integral ``L = ∫ T_v σ_t a p E T_l ds`` with the midpoint rule (error O(ds²)).
+docs/design.md §2's integral ``L = ∫ T_v σ_t a p E T_l ds`` with the midpoint rule (error O(ds²)).
 """
 
 from __future__ import annotations

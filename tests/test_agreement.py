@@ -1,6 +1,6 @@
 """The two renderers agree where they must: IVROM's shadowed single scattering against Mitsuba's.
 
-DESIGN.md §2: IVROM's ``direct`` model with ``w_direct = 0`` discretizes the same integral that
+docs/design.md §2: IVROM's ``direct`` model with ``w_direct = 0`` discretizes the same integral that
 Mitsuba's ``single`` estimator (volpath, max_depth = 2) samples, so the two images must register
 to a fraction of a pixel and carry the same energy.
 """

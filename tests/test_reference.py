@@ -66,7 +66,7 @@ def slab(*overrides: str):
 
 @pytest.fixture(scope="session", autouse=True)
 def mitsuba_variant():
-    """One variant for the whole session (DESIGN.md §4: set it once)."""
+    """One variant for the whole session (docs/design.md §4: set it once)."""
     return activate(VARIANT, threads=2)
 
 
@@ -109,8 +109,8 @@ def write_volume_scene(tmp_path: Path, v: np.ndarray, toml: str, name: str = "s"
     ids=["isotropic-front", "hg-front", "hg-behind"],
 )
 def test_single_scattering_matches_the_closed_form(phase, light_z):
-    """Light in front (d_l = d_v): L = a E p (1 − e^{−2σD}) / 2 (DESIGN.md §2). Light from behind
-    (d_l = −d_v, entering the back face):
+    """Light in front (d_l = d_v): L = a E p (1 − e^{−2σD}) / 2 (docs/design.md §2). Light from
+    behind (d_l = −d_v, entering the back face):
     L = a E p ∫₀^D σ e^{−σs} e^{−σ(D−s)} ds = a E p σ D e^{−σD}.
     Each colour channel has its own albedo, so this also checks RGB albedo with scalar σ_t."""
     g = 0.7 if phase == "hg" else 0.0

@@ -1,4 +1,4 @@
-"""IVROM renderer: closed forms, an independent integrator, invariants (DESIGN.md §2–§3)."""
+"""IVROM renderer: closed forms, an independent integrator, invariants (docs/design.md §2–§3)."""
 
 from __future__ import annotations
 
@@ -47,7 +47,7 @@ def test_absorption_matches_closed_form_at_oblique_views(beta):
     scene = load_scene("slab", [f"camera.beta_deg={beta}", "camera.width=72", "camera.height=72"])
     length = _box_path_lengths(scene)
     mask = _interior(length)
-    # DESIGN.md §2: L = a E p (1 − e^{−σ_t l}), l the ray's path through the box.
+    # docs/design.md §2: L = a E p (1 − e^{−σ_t l}), l the ray's path through the box.
     expected = SLAB_ALBEDO * ISOTROPIC * (1 - np.exp(-SLAB_SIGMA * length))[..., None]
     got = render(scene, "absorption").image
     rel = np.abs(got[mask] / expected[mask] - 1)
@@ -60,7 +60,7 @@ def test_direct_without_surface_term_matches_headon_closed_form(mode):
     scene = load_scene("slab", [f"ivrom.light_mode='{mode}'"])
     got = render(scene, "direct").image[16:48, 16:48]
     depth = 32.0
-    # DESIGN.md §2: L = a E p (1 − e^{−2 σ_t D}) / 2 for a head-on light.
+    # docs/design.md §2: L = a E p (1 − e^{−2 σ_t D}) / 2 for a head-on light.
     expected = SLAB_ALBEDO * ISOTROPIC * (1 - np.exp(-2 * SLAB_SIGMA * depth)) / 2
     assert np.abs(got / expected - 1).max() < CLOSED_FORM_RTOL
 
@@ -69,7 +69,7 @@ def test_paper_shadow_overcounts_by_the_predicted_factor():
     exact = render(load_scene("slab"), "direct").image[32, 32]
     paper = render(load_scene("slab", ["ivrom.shadow='paper'"]), "direct").image[32, 32]
     # Eq. (16) lights each slab with the light before it: Σ α e^{−2τk} against the exact
-    # (1 − e^{−2τN}) / 2, a ratio of 2 / (1 + e^{−τ}) for a head-on light (DESIGN.md §2).
+    # (1 − e^{−2τN}) / 2, a ratio of 2 / (1 + e^{−τ}) for a head-on light (docs/design.md §2).
     tau = SLAB_SIGMA * 1.0
     np.testing.assert_allclose(paper / exact, 2 / (1 + np.exp(-tau)), rtol=1e-4)
 
@@ -113,7 +113,7 @@ def test_interleaved_and_light_volume_agree(blobs_scene):
     a, b = renders["interleaved"].image, renders["volume"].image
     # Both integrate the same light; they differ by the light volume's extra bilinear
     # resampling (per voxel, then into the view) and its midpoint rule inside a slab
-    # (0.3 % at τ = 0.15, DESIGN.md §2): same bound as against the ray marcher.
+    # (0.3 % at τ = 0.15, docs/design.md §2): same bound as against the ray marcher.
     assert abs(a.mean() / b.mean() - 1) < MARCH_MEAN_RTOL
     assert np.sqrt(((a - b) ** 2).mean()) / b.mean() < MARCH_RMS_RTOL
 
