@@ -27,7 +27,7 @@ from typing import Protocol
 import numpy as np
 from tqdm import tqdm
 
-from ivrom.light import LightPropagator
+from ivrom.light import LightPropagator, in_slab_emission
 from ivrom.shearwarp import ImagePlane, bilinear
 
 __all__ = [
@@ -69,6 +69,9 @@ class SlabModel:
         The light enters the slabs from the back (back-to-front compositing).
     early_termination : float
         Transmittance below which a front-to-back ray stops.
+    h : float
+        Slab thickness along the principal axis, voxels (a light volume is read at each slab's
+        front and back, ``κ ∓ h/2``).
     """
 
     ds_v: float
@@ -77,6 +80,7 @@ class SlabModel:
     sigma_i_ratio: float
     from_behind: bool
     early_termination: float
+    h: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -157,8 +161,16 @@ class SliceSource(Protocol):
         """Per-voxel channels of layout slice ``k`` on a padded window: ``sigma`` (h, w),
         ``albedo`` (3, h, w) and, as the model needs them, the direct colour's factor
         ``shade`` (eq. 10's shading, h, w; absent: 1), the indirect colour's factor ``w_i``
-        (h, w; absent: no indirect term) and the light volume's ``light_direct`` and
-        ``light_indirect`` (h, w). The colours are ``albedo · shade`` and ``albedo · w_i``."""
+        (h, w; absent: no indirect term) and the light volume's ``light_indirect`` (h, w). The
+        colours are ``albedo · shade`` and ``albedo · w_i``."""
+
+    def has_light_depth(self) -> bool:
+        """Whether a light volume's optical depth lights the direct term."""
+
+    def light_depth(self, kappa: float, c: tuple[float, float], win) -> np.ndarray:
+        """The light volume's optical depth at slab-axis position ``κ`` on the image-plane
+        pixels ``win = (lo, hi, a_lo, a_hi)``, pixel ``(b, x)`` at slice position
+        ``(b, x) + c`` (:func:`ivrom.light.depth_window`), shape (hi − lo, a_hi − a_lo)."""
 
 
 _POOLS: dict[int, ThreadPoolExecutor] = {}
@@ -183,6 +195,8 @@ class _Slab:
     fy: float
     fx: float
     rel: tuple[float, float] | None
+    #: ``(κ, c)`` of the slab's front and back faces, for a light volume's depth reads.
+    faces: tuple | None = None
 
 
 def composite(
@@ -253,7 +267,11 @@ def composite(
             c_l = light_plane.c(kq)
             light.begin(*(light_sigma.pop(i, None) or sigma_on_light(i)))
             rel = (c_v[0] - c_l[0], c_v[1] - c_l[1])
-        st = _Slab(k0, k1, w, box, row_cols, y0, x0, c_v[0] - y0, c_v[1] - x0, rel)
+        faces = None
+        if light is None and model.shadow != "none":
+            kf, kb = kq - 0.5 * model.h, kq + 0.5 * model.h
+            faces = ((kf, plane.c(kf)), (kb, plane.c(kb)))
+        st = _Slab(k0, k1, w, box, row_cols, y0, x0, c_v[0] - y0, c_v[1] - x0, rel, faces)
         if pool is None:
             _band(source, st, bands[0], out, model, light, direct)
         else:
@@ -334,6 +352,9 @@ def _band(source, st: _Slab, band, out, model: SlabModel, light, direct: bool) -
         vals = {k: bilinear(a, fy, fx) for k, a in ch.items()}
         vals["direct"] = (vals["direct"], None) if direct else None
         vals["indirect"] = (vals["indirect"], None) if "indirect" in vals else None
+    if st.faces is not None and source.has_light_depth():
+        win = (lo, hi, a_lo, a_hi)
+        vals["light_depth"] = [source.light_depth(kf, c, win) for kf, c in st.faces]
     _emit(vals, (lo, hi, a_lo, a_hi), st, out, model, light)
 
 
@@ -379,9 +400,15 @@ def _emit(vals, win, st: _Slab, out, model: SlabModel, light) -> None:
                 weight, scale = np.expm1(neg_tau), -1.0
             weight *= i_pre
         else:
-            weight = np.expm1(neg_tau)
-            weight *= vals["light_direct"]
-            scale = -1.0
+            tau_f, tau_b = vals["light_depth"]
+            if model.shadow == "exact":
+                weight = in_slab_emission(-neg_tau, tau_f, tau_b)
+                scale = 1.0
+            else:
+                # Li et al. 2008, eq. (16) as printed: the slab lit by the light at its front.
+                weight = np.expm1(neg_tau)
+                weight *= np.exp(-np.maximum(tau_f, np.float32(0.0)))
+                scale = -1.0
         weight *= np.float32(scale)
         _accumulate(out[0:3], rows, cols, col, weight, tv, trans, behind)
     col = vals.get("indirect")

@@ -30,7 +30,7 @@ from numba.extending import overload
 from ivrom.classification import TransferTable
 from ivrom.compositing import ViewTerms
 from ivrom.frames import VolumeGeometry
-from ivrom.light import LightVolume, _bracket, _union
+from ivrom.light import MAX_DEPTH, LightVolume, _bracket, _union, bracket_linear
 from ivrom.shearwarp import ImagePlane, factorize, sample_positions
 
 __all__ = [
@@ -75,6 +75,26 @@ def _f32_impl(x):
             # float32's places are the value times 2^-112 (non-negative data: no sign bit).
             u = np.uint32(x) & np.uint32(0x7FFF)
             return np.uint32(u << np.uint32(13)).view(np.float32) * np.float32(2.0**112)
+
+        return decode
+    return lambda x: np.float32(x)
+
+
+def _f32_signed(x):
+    """:func:`_f32` for data that may be negative (extrapolated optical depths)."""
+
+
+@overload(_f32_signed)
+def _f32_signed_impl(x):
+    from numba.core import types
+
+    if isinstance(x, types.Integer):
+
+        def decode(x):
+            u = np.uint32(x)
+            mag = np.uint32((u & np.uint32(0x7FFF)) << np.uint32(13)).view(np.float32)
+            v = mag * np.float32(2.0**112)
+            return -v if (u & np.uint32(0x8000)) != 0 else v
 
         return decode
     return lambda x: np.float32(x)
@@ -368,6 +388,8 @@ def _composite_slab(
     lfrac,
     LD,
     LI,
+    lvk,
+    lvw,
     scratch,
     rows,
 ):
@@ -379,7 +401,10 @@ def _composite_slab(
     swap)`` (``swap``: ``va`` is held ``[j, k, i]``);
     ``model = (−Δs_v, ρ, shadow, σ_i/σ_t, early termination)``. The light: the buffer ``T`` and
     indirect factor ``F`` read at ``(b + ly, a + lx) + lfrac`` (``lshift = (ly, lx, F_b0,
-    F_a0)``), or the light volume's padded ``LD``, ``LI`` interpolated with the colours.
+    F_a0)``), or the light volume: its optical depth ``LD`` read at the slab's front and back
+    faces (``lvk = (a0, a1, y0, x0)`` per face, ``lvw = (w, fy, fx)`` per face, as
+    :func:`ivrom.light.depth_window`) and its indirect factor ``LI`` interpolated with the
+    colours.
 
     Each pixel row runs as a few branch-free loops over its pixels (the mode tests sit outside
     them), which the compiler vectorizes. ``scratch`` (workers, 9, TILE + 1, cols) and ``rows``
@@ -466,13 +491,9 @@ def _composite_slab(
                 if light == _LIGHT_VOLUME:
                     for q in range(ncols):
                         i = min(max(c_lo + q, -1), ni) + 1
-                        ld = _f32(LD[a0, j + 1, i])
                         li = _f32(LI[a0, j + 1, i]) if has_ind else np.float32(0.0)
-                        if wk > 0:
-                            ld = ld * (one - wk) + _f32(LD[a1, j + 1, i]) * wk
-                            if has_ind:
-                                li = li * (one - wk) + _f32(LI[a1, j + 1, i]) * wk
-                        S[7, r, q] = ld
+                        if wk > 0 and has_ind:
+                            li = li * (one - wk) + _f32(LI[a1, j + 1, i]) * wk
                         S[8, r, q] = li
             nt, trans, alpha, tvs, wgt = R[5], R[6], R[7], R[8], R[9]
             gy = one - fy
@@ -511,16 +532,29 @@ def _composite_slab(
                         for m in range(n):
                             top = t0[m] * (one - lfy) + t1[m] * lfy
                             bot = t0[m + 1] * (one - lfy) + t1[m + 1] * lfy
-                            wgt[m] = top * (one - lfx) + bot * lfx
+                            wgt[m] = _exp(-(top * (one - lfx) + bot * lfx))
                     if shadow == 0:
                         for m in range(n):
                             wgt[m] = alpha[m]
                     elif light == _LIGHT_VOLUME:
-                        _row_bil(
-                            wgt, S[7, rr, q0 : q0 + n + 1], S[7, rr + 1, q0 : q0 + n + 1], fy, fx, n
-                        )
-                        for m in range(n):
-                            wgt[m] *= alpha[m]
+                        tf, tb = R[0], R[1]
+                        _depth_row(tf, LD, lvk[0:4], lvw[0:3], b, p_lo, n)
+                        _depth_row(tb, LD, lvk[4:8], lvw[3:6], b, p_lo, n)
+                        if shadow == 2:
+                            # Li et al. 2008, eq. (16) as printed: lit by the light at its front.
+                            for m in range(n):
+                                wgt[m] = _exp(-max(tf[m], np.float32(0.0))) * alpha[m]
+                        else:
+                            # docs/design.md §2 (ivrom.light.in_slab_emission).
+                            for m in range(n):
+                                t_f = max(tf[m], np.float32(0.0))
+                                tau_v = -nt[m]
+                                x = tau_v + (max(tb[m], np.float32(0.0)) - t_f)
+                                if abs(x) < np.float32(1e-4):
+                                    phi = one - np.float32(0.5) * x
+                                else:
+                                    phi = -_expm1(-x) / x
+                                wgt[m] = _exp(-t_f) * tau_v * phi
                     elif shadow == 2:
                         # Li et al. 2008, eq. (16) as printed: the slab lit by the light before it.
                         for m in range(n):
@@ -588,6 +622,31 @@ def _composite_slab(
 
 
 @njit(cache=True, inline="always", error_model="numpy")
+def _depth_row(dst, LD, k, wt, b, p_lo, n):
+    """``dst[m]``: the light volume's optical depth (padded ``LD``) seen by pixel ``(b, p_lo + m)``
+    at one face of the slab: slices ``k[0], k[1]`` with weights ``1 − wt[0], wt[0]`` (which may
+    extrapolate), bilinear at voxel position ``(b + k[2], p + k[3]) + (wt[1], wt[2])``, indices
+    clamped to the pad (:func:`ivrom.light.depth_window`)."""
+    one = np.float32(1.0)
+    nj2, ni2 = LD.shape[1], LD.shape[2]
+    w1 = wt[0]
+    w0 = one - w1
+    fy, fx = wt[1], wt[2]
+    r0 = min(max(b + k[2] + 1, 0), nj2 - 1)
+    r1 = min(max(b + k[2] + 2, 0), nj2 - 1)
+    for m in range(n):
+        c = p_lo + m + k[3] + 1
+        c0 = min(max(c, 0), ni2 - 1)
+        c1 = min(max(c + 1, 0), ni2 - 1)
+        acc = np.float32(0.0)
+        for s, ws in ((k[0], w0), (k[1], w1)):
+            top = _f32_signed(LD[s, r0, c0]) * (one - fy) + _f32_signed(LD[s, r1, c0]) * fy
+            bot = _f32_signed(LD[s, r0, c1]) * (one - fy) + _f32_signed(LD[s, r1, c1]) * fy
+            acc += ws * (top * (one - fx) + bot * fx)
+        dst[m] = acc
+
+
+@njit(cache=True, inline="always", error_model="numpy")
 def _row_bil(dst, r0, r1, fy, fx, n):
     """``dst[m]`` = bilinear of rows ``r0``, ``r1`` at ``m + (fy, fx)``."""
     one = np.float32(1.0)
@@ -619,8 +678,9 @@ def _row_emit(acc, r0, r1, fy, fx, wgt, trans, n, behind):
 def _light_begin(
     va, swap, ak, w, box, lfrac, tab, base, slope, kink, xp, fp, neg_ds, ratio, att_T, att_I
 ):
-    """A slab's attenuation on the light plane over its box (eqs. 18–19):
-    ``att_T = e^{−σ Δs_l}``, ``att_I = e^{−σ_i Δs_l}``, σ resampled at the light's shift as
+    """A slab's attenuation on the light plane over its box (eqs. 18–19): its optical depth
+    along the light ``att_T = σ Δs_l`` (the direct buffer holds optical depth) and
+    ``att_I = e^{−σ_i Δs_l}``, σ resampled at the light's shift as
     :func:`ivrom.shearwarp.resample_slice` does. Light pixel ``(t, s)`` of the window samples
     voxel position ``(r0 − 1 + t + fy, c0 − 1 + s + fx)``."""
     _nk, nj, ni = _vshape(va, swap)
@@ -661,13 +721,11 @@ def _light_begin(
             for q in range(wd):
                 top = s0[q] * gy + s1[q] * fy
                 bot = s0[q + 1] * gy + s1[q + 1] * fy
-                at[q] = (top * gx + bot * fx) * neg_ds
+                at[q] = (top * gx + bot * fx) * -neg_ds
             if indirect:
                 ai = att_I[r]
                 for q in range(wd):
-                    ai[q] = _exp(at[q] * ratio)
-            for q in range(wd):
-                at[q] = _exp(at[q])
+                    ai[q] = _exp(at[q] * -ratio)
 
 
 @njit(parallel=True, cache=True, error_model="numpy")
@@ -696,15 +754,15 @@ def _indirect_factor(I_cur, att_I, origin, region, post, F):
 
 @njit(parallel=True, cache=True, error_model="numpy")
 def _light_end(T, I_cur, att_T, att_I, origin):
-    """Attenuate the buffers by the slab (eqs. 18–19)."""
+    """Attenuate the buffers by the slab (eqs. 18–19): the direct buffer's optical depth grows
+    by the slab's, the indirect buffer is multiplied by its attenuation."""
     ob, oa = origin[0], origin[1]
     h, wd = att_T.shape
     indirect = att_I.shape[0] > 1
     for r in prange(h):
         t_row = T[ob + r, oa : oa + wd]
         for q in range(wd):
-            t = t_row[q] * att_T[r, q]
-            t_row[q] = t if t >= TINY else np.float32(0.0)
+            t_row[q] += att_T[r, q]
         if indirect:
             i_row = I_cur[ob + r, oa : oa + wd]
             for q in range(wd):
@@ -733,9 +791,9 @@ def _store_light(
     direct,
     indirect,
 ):
-    """Light-volume slice ``k``: ``T`` read at voxel ``(j, i)`` + ``read`` (+ ``frac``),
-    attenuated into the voxel by ``e^{−σ depth}`` (``depth`` = 0 for eq. 16's ``I_pre``), and
-    the indirect factor ``F`` (its region starts at pixel ``read``)."""
+    """Light-volume slice ``k``: the optical depth ``T`` read at voxel ``(j, i)`` + ``read``
+    (+ ``frac``), plus ``σ depth`` into the voxel (``depth`` = 0 for eq. 16's ``I_pre``), and the
+    indirect factor ``F`` (its region starts at pixel ``read``)."""
     _nk, nj, ni = _vshape(va, swap)
     ry, rx = read[0], read[1]
     fy, fx = frac[0], frac[1]
@@ -746,11 +804,11 @@ def _store_light(
         for i in range(ni):
             top = t0[i] * (np.float32(1.0) - fy) + t1[i] * fy
             bot = t0[i + 1] * (np.float32(1.0) - fy) + t1[i + 1] * fy
-            t_pre = top * (np.float32(1.0) - fx) + bot * fx
+            tau = top * (np.float32(1.0) - fx) + bot * fx
             if depth > 0:
                 sg = _transfer(row[i], tab, base, slope, kink, xp, fp, bends)[0]
-                t_pre = t_pre * _exp(-sg * depth)
-            _store(direct, k, j, i, t_pre)
+                tau += sg * depth
+            _store(direct, k, j, i, min(tau, np.float32(MAX_DEPTH)))
         if has_ind:
             f0, f1 = F[j], F[j + 1]
             for i in range(ni):
@@ -1002,13 +1060,15 @@ _DUMMY3 = np.zeros((1, 1, 1), dtype=np.float32)
 
 
 class _Buffers:
-    """The interleaved light buffer (``T``, ``I_cur``) on the light's plane."""
+    """The interleaved light buffer on the light's plane: ``T`` holds the direct light's optical
+    depth (read as ``e^{−T}``; see :class:`ivrom.light.LightPropagator`), ``I_cur`` the
+    indirect light."""
 
     def __init__(self, plane: ImagePlane, ds_l: float, ratio: float, indirect: bool, post: bool):
         self.plane = plane
         self.neg_ds = np.float32(-ds_l)
         self.ratio = np.float32(ratio)
-        self.T = np.ones(plane.size, dtype=np.float32)
+        self.T = np.zeros(plane.size, dtype=np.float32)
         self.indirect = indirect
         self.post = post
         self.I_cur = np.ones(plane.size, dtype=np.float32) if indirect else _DUMMY2
@@ -1102,7 +1162,7 @@ def composite_fused(
         light = _LIGHT_BUFFER
     elif slabs.light is not None:
         light = _LIGHT_VOLUME
-    LD = _light_arg(slabs.light.get("direct") if slabs.light else None)
+    LD = _light_arg(slabs.light.get("depth") if slabs.light else None)
     LI = _light_arg(slabs.light.get("indirect") if slabs.light else None)
     shadow = _SHADOW[model.shadow]
     if not slabs.lit:
@@ -1145,6 +1205,17 @@ def composite_fused(
             a_lo, a_hi = max(0, c0 - 1 - x0), min(wi_px, c1 - x0 + 1)
             lshift = np.zeros(4, dtype=np.int64)
             lfrac = np.zeros(2, dtype=np.float32)
+            lvk = np.zeros(8, dtype=np.int64)
+            lvw = np.zeros(6, dtype=np.float32)
+            if light == _LIGHT_VOLUME and shadow != 0:
+                for f, kf in enumerate((kq - 0.5 * model.h, kq + 0.5 * model.h)):
+                    b0, b1, wf = bracket_linear(kf, nk)
+                    cf = plane.c(kf)
+                    yf, xf = math.floor(cf[0]), math.floor(cf[1])
+                    s0 = nk - 1 - b0 if slabs.flip else b0
+                    s1 = nk - 1 - b1 if slabs.flip else b1
+                    lvk[4 * f : 4 * f + 4] = (s0, s1, yf, xf)
+                    lvw[3 * f : 3 * f + 3] = (wf, cf[0] - yf, cf[1] - xf)
             F = _DUMMY2
             T = _DUMMY2
             if buffers is not None:
@@ -1178,6 +1249,8 @@ def composite_fused(
                 lfrac,
                 LD,
                 LI,
+                lvk,
+                lvw,
                 scratch,
                 rows,
             )
@@ -1256,6 +1329,6 @@ def light_volume_fused(
         direct = direct.view(np.float16)
         ind = ind.view(np.float16)
     return LightVolume(
-        direct=fac.unarrange(direct),
+        depth=fac.unarrange(direct),
         indirect=fac.unarrange(ind) if indirect else None,
     )

@@ -27,7 +27,16 @@ from ivrom.shearwarp import (
     slice_bounds,
 )
 
-__all__ = ["LightPropagator", "LightVolume", "light_volume", "six_mean"]
+__all__ = [
+    "MAX_DEPTH",
+    "LightPropagator",
+    "LightVolume",
+    "bracket_linear",
+    "depth_window",
+    "in_slab_emission",
+    "light_volume",
+    "six_mean",
+]
 
 
 def six_mean(i_next: np.ndarray, i_cur: np.ndarray) -> np.ndarray:
@@ -81,7 +90,11 @@ class LightPropagator:
         self.plane = plane
         self.ds_l = np.float32(ds_l)
         self.ratio = np.float32(sigma_i_ratio)
-        self.T = np.ones(plane.size, dtype=np.float32)
+        # The direct light is carried as optical depth, not transmittance: reading it between
+        # light rays interpolates the depth, which is linear across rays in a homogeneous medium
+        # where the transmittance is not (a 60° light through σΔ = 0.625 per voxel read T 20 %
+        # too bright half-way between two rays).
+        self.D = np.zeros(plane.size, dtype=np.float32)
         self.has_indirect = indirect
         self.indirect_post = indirect_post
         self.I_cur = np.ones(plane.size, dtype=np.float32) if indirect else None
@@ -98,16 +111,21 @@ class LightPropagator:
         h, w = sigma_l.shape
         self._window = (slice(b0, b0 + h), slice(a0, a0 + w))
         self._origin = (b0, a0)
-        neg_tau = np.multiply(sigma_l, -self.ds_l, dtype=np.float32)
+        tau = np.multiply(sigma_l, self.ds_l, dtype=np.float32)
         if self.has_indirect:
             # Li et al. 2008, eq. (19): I_post = I_pre (1 − α_i), α_i from σ_i on the light path.
-            self._att_I = np.exp(neg_tau * self.ratio)
-        self._att_T = np.exp(neg_tau, out=neg_tau)
+            self._att_I = np.exp(tau * -self.ratio)
+        self._tau = tau
+
+    def depth(self, c: tuple[float, float], origin: tuple[int, int], size: tuple[int, int]):
+        """Optical depth to the light before this slab, read like :meth:`direct`."""
+        return read_bilinear(self.D, c, origin, size).astype(np.float32, copy=True)
 
     def direct(self, c: tuple[float, float], origin: tuple[int, int], size: tuple[int, int]):
         """Direct light before this slab (``I_pre^D``) at plane position ``(b + c_j, a + c_i)``
         for the window at ``origin`` of ``size``."""
-        return read_bilinear(self.T, c, origin, size)
+        # A copy: the read may be a view of the buffer when the shift is whole pixels.
+        return np.exp(-read_bilinear(self.D, c, origin, size))
 
     def indirect(self, c: tuple[float, float], origin: tuple[int, int], size: tuple[int, int]):
         """Eq. (20)'s light factor, ``I_post · I_a`` (or ``I_a``), read like :meth:`direct`."""
@@ -138,7 +156,7 @@ class LightPropagator:
     def end(self) -> None:
         """Attenuate the buffers by the slab (eqs. 18–19) and move to the next slab (§4 (4))."""
         if self._window is not None:
-            self.T[self._window] *= self._att_T
+            self.D[self._window] += self._tau
             if self.has_indirect:
                 self.I_cur[self._window] *= self._att_I
         self._window = None
@@ -151,15 +169,19 @@ class LightVolume:
 
     Attributes
     ----------
-    direct : ndarray
-        Direct transmittance from the light to the voxel centre (``exact``) or to the front of
-        the voxel's slab along the light (``paper``, eq. 16's ``I_pre``).
+    depth : ndarray
+        Optical depth from the light to the voxel centre (the direct light there is
+        ``e^{−depth}``), at most :data:`MAX_DEPTH`.
     indirect : ndarray or None
         Eq. (20)'s light factor at the voxel.
     """
 
-    direct: np.ndarray
+    depth: np.ndarray
     indirect: np.ndarray | None
+
+
+#: Stored optical depths stop here (float16's range; ``e^{−MAX_DEPTH}`` is zero in float32).
+MAX_DEPTH = 1.0e4
 
 
 def light_volume(
@@ -184,8 +206,9 @@ def light_volume(
     d_l : ndarray, shape (3,)
         Unit travel direction of the light, world ``(x, y, z)``.
     shadow : str
-        ``exact``: transmittance at the voxel centre (attenuated inside its own slab);
-        ``paper``: the light before the slab (eq. 16's ``I_pre``).
+        ``exact``: the depth at the voxel centre (attenuated inside its own slab); ``paper``:
+        before the voxel's slab along the light. The renderer always sweeps ``exact`` and applies
+        eq. (16)'s reading where the view reads the volume.
     layout : AxisLayout, optional
         The classified layout of the light's principal axis (its padded σ_t and slice boxes).
     dtype : numpy dtype
@@ -217,7 +240,7 @@ def light_volume(
     pos = (np.arange(nk) + 0.5) / h
     slab_of = np.clip(np.floor(pos).astype(int), 0, kappa.size - 1)
     depth_in = np.clip(pos - slab_of, 0.0, 1.0)
-    direct = np.empty((nk, nj, ni), dtype=dtype)
+    depth_out = np.empty((nk, nj, ni), dtype=dtype)
     ind = np.empty((nk, nj, ni), dtype=dtype) if indirect else None
     for q, kq in enumerate(kappa):
         k0, k1, w = _bracket(kq, nk)
@@ -231,17 +254,17 @@ def light_volume(
             prop.begin(sigma_l[0], origin)
         read_c = (-c[0], -c[1])
         for k in np.flatnonzero(slab_of == q):
-            t_pre = prop.direct(read_c, (0, 0), (nj, ni))
+            tau = prop.depth(read_c, (0, 0), (nj, ni))
             if shadow == "exact":
-                depth = ds_l * np.float32(depth_in[k])
-                t_pre = t_pre * np.exp(-sig[k].astype(np.float32) * depth)
-            direct[k] = as_storage(t_pre, dtype, dim=True)
+                tau += sig[k].astype(np.float32) * (ds_l * np.float32(depth_in[k]))
+            np.minimum(tau, np.float32(MAX_DEPTH), out=tau)
+            depth_out[k] = as_storage(tau, dtype, dim=True)
             if indirect:
                 ind[k] = as_storage(prop.indirect(read_c, (0, 0), (nj, ni)), dtype, dim=True)
         prop.end()
     # Views of the light-frame arrays: each view axis copies what it needs into its own layout.
     return LightVolume(
-        direct=fac.unarrange(direct),
+        depth=fac.unarrange(depth_out),
         indirect=None if ind is None else fac.unarrange(ind),
     )
 
@@ -261,3 +284,75 @@ def _union(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     if b[0] < 0:
         return a
     return np.array([min(a[0], b[0]), max(a[1], b[1]), min(a[2], b[2]), max(a[3], b[3])])
+
+
+def bracket_linear(kappa: float, nk: int) -> tuple[int, int, float]:
+    """Two neighbouring voxel slices and the weight of the upper one for linear interpolation at
+    ``κ``, extrapolating beyond the outermost slices (weight below 0 or above 1) instead of
+    clamping: for an optical depth, which is linear across the box's faces' half voxels."""
+    if nk < 2:
+        return 0, 0, 0.0
+    k0 = int(np.clip(np.floor(kappa), 0, nk - 2))
+    return k0, k0 + 1, float(kappa - k0)
+
+
+def depth_window(
+    depth: np.ndarray,
+    a: tuple[int, int],
+    w: float,
+    c: tuple[float, float],
+    win: tuple[int, int, int, int],
+) -> np.ndarray:
+    """The light volume's optical depth at the pixels ``win = (lo, hi, a_lo, a_hi)`` of an image
+    plane, at one position along the slab axis.
+
+    Parameters
+    ----------
+    depth : ndarray, shape (nk, nj + 2, ni + 2)
+        Optical depth to the light, padded by linear extrapolation (float32 or float16).
+    a : (int, int)
+        The two layout slices around the position, and ``w`` the weight of the second
+        (:func:`bracket_linear`; may lie outside [0, 1]).
+    c : (float, float)
+        Pixel ``(b, x)`` sees slice position ``(b + c_j, x + c_i)`` there.
+
+    Returns
+    -------
+    ndarray, shape (hi − lo, a_hi − a_lo), float32
+    """
+    lo, hi, a_lo, a_hi = win
+    nj2, ni2 = depth.shape[1:]
+    y0, x0 = int(np.floor(c[0])), int(np.floor(c[1]))
+    fy, fx = np.float32(c[0] - y0), np.float32(c[1] - x0)
+    rows = np.clip(np.arange(lo, hi + 1) + y0 + 1, 0, nj2 - 1)
+    cols = np.clip(np.arange(a_lo, a_hi + 1) + x0 + 1, 0, ni2 - 1)
+    out = np.zeros((hi - lo, a_hi - a_lo), dtype=np.float32)
+    for k, wk in ((a[0], 1.0 - w), (a[1], w)):
+        if wk == 0.0:
+            continue
+        win_k = depth[k][np.ix_(rows, cols)].astype(np.float32)
+        top = win_k[:-1] * (np.float32(1.0) - fy) + win_k[1:] * fy
+        out += np.float32(wk) * (top[:, :-1] * (np.float32(1.0) - fx) + top[:, 1:] * fx)
+    return out
+
+
+def in_slab_emission(tau_v: np.ndarray, tau_front: np.ndarray, tau_back: np.ndarray) -> np.ndarray:
+    """Emission of a homogeneous slab per unit ``a L_g``, the light decaying exponentially inside
+    it from ``e^{−τ_f}`` at its front to ``e^{−τ_b}`` at its back: docs/design.md §2.
+
+    ``∫₀^Δs σ e^{−σs} e^{−τ_f − Δτ s/Δs} ds = e^{−τ_f} τ_v (1 − e^{−(τ_v + Δτ)}) / (τ_v + Δτ)``
+    with ``Δτ = τ_b − τ_f`` (negative for light entering from behind). Exact for
+    piecewise-constant media, whatever the light's direction; ``τ_v + Δτ → 0`` gives
+    ``e^{−τ_f} τ_v``. Depths below zero (extrapolated beyond the lit face) count as zero.
+
+    Parameters
+    ----------
+    tau_v, tau_front, tau_back : ndarray
+        The slab's view optical depth and the light's optical depth at its front and back.
+    """
+    tf = np.maximum(tau_front, np.float32(0.0))
+    s = tau_v + (np.maximum(tau_back, np.float32(0.0)) - tf)
+    small = np.abs(s) < np.float32(1e-4)
+    safe = np.where(small, np.float32(1.0), s)
+    phi = np.where(small, np.float32(1.0) - np.float32(0.5) * s, -np.expm1(-s) / safe)
+    return (np.exp(-tf) * tau_v * phi).astype(np.float32)

@@ -52,7 +52,15 @@ from ivrom.fused import (
     light_volume_fused,
     pad_layout,
 )
-from ivrom.light import LightPropagator, LightVolume, _bracket, _union, light_volume
+from ivrom.light import (
+    LightPropagator,
+    LightVolume,
+    _bracket,
+    _union,
+    bracket_linear,
+    depth_window,
+    light_volume,
+)
 from ivrom.phase import cos_scattering_angle, phase_value
 from ivrom.presets import resolve_transfer
 from ivrom.refinement import block_mean, refine_field
@@ -481,6 +489,7 @@ def _slab_model(scene, fac, d_v, h, lit, light_mode, from_behind) -> SlabModel:
         sigma_i_ratio=scene.transfer.sigma_i_ratio,
         from_behind=from_behind,
         early_termination=settings.early_termination,
+        h=h,
     )
 
 
@@ -658,14 +667,18 @@ class _Source:
             np.clip(w, 0.0, 1.0, out=w)
             out["w_i"] = w
         if self.terms.light is not None:
-            if self.terms.lit:
-                out["light_direct"] = as_float32(
-                    self.terms.light["direct"][k, rows, cols], signed=False
-                )
             if self.terms.indirect is not None:
                 li = self.terms.light["indirect"][k, rows, cols]
                 out["light_indirect"] = as_float32(li, signed=False)
         return out
+
+    def has_light_depth(self) -> bool:
+        return self.terms.light is not None and self.terms.lit and "depth" in self.terms.light
+
+    def light_depth(self, kappa: float, c: tuple[float, float], win) -> np.ndarray:
+        k0, k1, w = bracket_linear(kappa, self.nk)
+        slices = (self._index(k0), self._index(k1))
+        return depth_window(self.terms.light["depth"], slices, w, c, win)
 
 
 def _clamped(a: np.ndarray, rows: slice, cols: slice) -> np.ndarray:
@@ -685,6 +698,8 @@ def _light_volume(
     """The light volume for this light and these settings, swept once and reused across views."""
     s = scene.ivrom
     key = _light_key(scene, indirect)
+    # The sweep stores the light at the voxel centres whatever ivrom.shadow says: the view
+    # applies the shadow reading when it reads the volume at each slab's faces.
     lv = prepared.light_volumes.get(key) if reuse else None
     if lv is None and _fused(scene):
         fac_l = factorize(prepared.geometry, scene.light_direction)
@@ -697,7 +712,7 @@ def _light_volume(
             scene.light_direction,
             sigma_i_ratio=scene.transfer.sigma_i_ratio,
             sample_spacing=s.sample_spacing,
-            shadow=s.shadow,
+            shadow="exact",
             indirect=indirect,
             indirect_post=s.indirect_post,
             dtype=STORAGE[s.storage],
@@ -716,7 +731,7 @@ def _light_volume(
             scene.light_direction,
             sigma_i_ratio=scene.transfer.sigma_i_ratio,
             sample_spacing=s.sample_spacing,
-            shadow=s.shadow,
+            shadow="exact",
             indirect=indirect,
             indirect_post=s.indirect_post,
             layout=layout,
@@ -735,7 +750,6 @@ def _light_key(scene: Scene, indirect: bool) -> tuple:
         tuple(np.round(scene.light_direction, 12)),
         scene.transfer.sigma_i_ratio,
         s.sample_spacing,
-        s.shadow,
         s.indirect_post,
         indirect,
         s.storage,
@@ -763,21 +777,57 @@ def _light_layout(
     dtype = STORAGE[s.storage]
     perm = tuple(2 - w for w in world_axes)
     out = {}
-    for name, arr in (("direct", lv.direct), ("indirect", lv.indirect)):
-        if arr is None:
-            continue
-        a = np.transpose(arr, perm)
+    if lv.depth is not None:
+        a = np.transpose(lv.depth, perm)
+        if m != 1:
+            a = _block_mean(a, m)
+        out["depth"] = _depth_layout(a, dtype)
+    if lv.indirect is not None:
+        a = np.transpose(lv.indirect, perm)
         if m != 1:
             a = _block_mean(a, m)
         if a.dtype != dtype:
             a = as_storage(np.ascontiguousarray(a, dtype=np.float32), dtype, dim=True)
-        padded = pad_layout(a)
-        out[name] = padded
+        out["indirect"] = pad_layout(a)
     prepared.seconds += time.perf_counter() - t0
     if fast.reuse_light_volume:
         prepared.light_volumes[key] = out
         prepared.light_volumes.pop(lkey, None)
     return out
+
+
+def _depth_layout(t: np.ndarray, dtype) -> np.ndarray:
+    """The light volume's optical depth to the light ``[k, j, i]``, padded by one voxel on every
+    side of ``j`` and ``i`` by linear extrapolation.
+
+    The view reads the depth at the front and the back of each slab (:func:`light_depth`), which
+    lie between voxel centres and, at the box's faces, beyond the outermost ones: the optical
+    depth is linear in a homogeneous region, so interpolating and extrapolating it linearly is
+    exact there, where interpolating ``T`` itself is not (docs/design.md §3).
+    """
+    nk, nj, ni = t.shape
+    out = np.empty((nk, nj + 2, ni + 2), dtype=dtype)
+    for k in range(nk):
+        d = np.empty((nj + 2, ni + 2), dtype=np.float32)
+        d[1:-1, 1:-1] = as_float32(np.asarray(t[k]), signed=False)
+        _extrapolate_pads(d)
+        out[k] = d if dtype == np.float32 else as_storage(d, dtype, dim=True)
+    return out
+
+
+def _extrapolate_pads(d: np.ndarray) -> None:
+    """Fill the one-voxel pad of a ``(nj + 2, ni + 2)`` slice by linear extrapolation of its
+    two outermost rows and columns (the edge value where there is only one)."""
+    if d.shape[0] > 3:
+        d[0, 1:-1] = 2 * d[1, 1:-1] - d[2, 1:-1]
+        d[-1, 1:-1] = 2 * d[-2, 1:-1] - d[-3, 1:-1]
+    else:
+        d[0, 1:-1], d[-1, 1:-1] = d[1, 1:-1], d[-2, 1:-1]
+    if d.shape[1] > 3:
+        d[:, 0] = 2 * d[:, 1] - d[:, 2]
+        d[:, -1] = 2 * d[:, -2] - d[:, -3]
+    else:
+        d[:, 0], d[:, -1] = d[:, 1], d[:, -2]
 
 
 def _block_mean(a: np.ndarray, m: int) -> np.ndarray:
