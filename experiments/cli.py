@@ -1,5 +1,5 @@
-"""``ivrom compare``, ``metrics``, ``bench``, ``regress`` and ``calibrate``: the comparator's
-command line."""
+"""``ivrom compare``, ``converge``, ``metrics``, ``bench``, ``regress`` and ``calibrate``: the
+comparator's command line."""
 
 from __future__ import annotations
 
@@ -148,8 +148,8 @@ def _cmd_metrics(args: argparse.Namespace) -> int:
 
 
 def add_experiment_commands(sub) -> None:
-    """Register ``compare``, ``metrics``, ``bench``, ``regress`` and ``calibrate`` on the
-    ``ivrom`` parser."""
+    """Register ``compare``, ``converge``, ``metrics``, ``bench``, ``regress`` and ``calibrate``
+    on the ``ivrom`` parser."""
     from reference.cli import _add_cache_dir
 
     p = sub.add_parser(
@@ -176,6 +176,10 @@ def add_experiment_commands(sub) -> None:
     _add_cache_dir(p)
     p.add_argument("--json", action="store_true", help="print metrics.json on stdout")
     p.set_defaults(func=_cmd_compare)
+
+    from experiments.converge import add_converge_command
+
+    add_converge_command(sub)
 
     from experiments.sweep import add_sweep_commands
 

@@ -1,0 +1,309 @@
+"""``ivrom converge``: Richardson extrapolation, the study's JSON, its command line, the physics."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import jsonschema
+import matplotlib.image
+import pytest
+
+from experiments.compare import ROWS
+from experiments.converge import (
+    QUANTITIES,
+    check_levels,
+    converge,
+    converge_schema,
+    parse_levels,
+    richardson,
+    row_figure,
+)
+from ivrom import load_scene
+from ivrom.cli import main
+from ivrom.errors import InputError
+
+# A small hollow shell (24 × 28 × 32 voxels, 24² pixels): levels 1 and 2 render in well under
+# a second, the reference in about two.
+HOLLOW = ["camera.width=24", "camera.height=24", "volume.shape=[24,28,32]"]
+# At 1024 spp the shadow row's noise-corrected relMSE reads 0.020–0.023 at level 1 and
+# −0.0004–0.0015 at level 2 over reference seeds 0–3; at 256 spp on a coarser shell the seeds'
+# spread (±0.01) swallowed the drop.
+SPP, PASSES = 1024, 4
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("cache")
+
+
+@pytest.fixture(scope="module")
+def hollow_study(cache_dir):
+    scene = load_scene("hollow", HOLLOW)
+    return converge(
+        scene,
+        levels=(1, 2),
+        rows=["shadow", "direct"],
+        spp=SPP,
+        passes=PASSES,
+        seed=0,
+        cache_dir=cache_dir,
+        progress=False,
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Richardson
+@pytest.mark.parametrize("p", [1.0, 2.0])
+@pytest.mark.parametrize("levels", [(1, 2, 4), (1, 3, 9), (1, 2, 4, 8)])
+def test_richardson_recovers_order_and_limit(p, levels):
+    e_inf, c = 0.0123, 0.7
+    values = [e_inf + c * m**-p for m in levels]
+    ex = richardson(values, levels[1] / levels[0])
+    assert ex.order == pytest.approx(p, abs=1e-9)
+    assert ex.continuum == pytest.approx(e_inf, abs=1e-9)
+    assert ex.converged is True and ex.order_assumed is False
+
+
+def test_richardson_from_above_and_below_one():
+    """Energy ratios approach 1 from either side; a negative C is the same algebra."""
+    for c in (0.3, -0.3):
+        ex = richardson([1 + c, 1 + c / 4, 1 + c / 16], 2.0)
+        assert ex.order == pytest.approx(2.0, abs=1e-9)
+        assert ex.continuum == pytest.approx(1.0, abs=1e-9)
+
+
+def test_richardson_two_levels_assumes_first_order():
+    ex = richardson([1.0, 0.6], 2.0)
+    assert ex.order == 1.0 and ex.order_assumed is True and ex.converged is None
+    assert ex.continuum == pytest.approx(0.2, abs=1e-12)
+    # Exact for a first-order sequence, at any ratio.
+    ex = richardson([0.5 + 0.9, 0.5 + 0.9 / 3], 3.0)
+    assert ex.continuum == pytest.approx(0.5, abs=1e-12)
+
+
+def test_richardson_without_an_order():
+    # Non-monotone, shrinking: no order, the finest value, converged.
+    ex = richardson([1.0, 0.5, 0.7], 2.0)
+    assert ex.order is None and ex.continuum == 0.7 and ex.converged is True
+    # Non-monotone, growing.
+    ex = richardson([1.0, 0.9, 1.5], 2.0)
+    assert ex.order is None and ex.continuum == 1.5 and ex.converged is False
+    # Same sign but growing: extrapolating would move away from the limit.
+    ex = richardson([1.0, 0.9, 0.6], 2.0)
+    assert ex.order is None and ex.continuum == 0.6 and ex.converged is False
+    # Flat to rounding, with three levels and with two.
+    for values in ([0.3, 0.3, 0.3], [0.31, 0.3, 0.3 + 1e-9], [0.3, 0.3]):
+        ex = richardson(values, 2.0)
+        assert ex.order is None and ex.continuum == values[-1] and ex.converged is True
+        assert ex.order_assumed is False
+    # A first difference of zero and a last one that is not: no order, not converging.
+    ex = richardson([0.3, 0.3, 0.2], 2.0)
+    assert ex.order is None and ex.converged is False
+    # A missing value gives nothing.
+    ex = richardson([0.3, None, 0.2], 2.0)
+    assert ex.order is None and ex.continuum is None
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("1,0", "1..8"),
+        ("2,1", "strictly increasing"),
+        ("1,1", "strictly increasing"),
+        ("a", "'a'"),
+        ("1,,2", "''"),
+        ("1", "at least two"),
+        ("1,2,5", "constant ratio"),
+        ("1,16", "1..8"),
+        ("1,3,9", "1..8"),
+    ],
+)
+def test_bad_levels_name_the_problem(text, message):
+    with pytest.raises(InputError, match=message) as info:
+        parse_levels(text)
+    assert "\n" not in str(info.value) and str(info.value).startswith("--levels")
+
+
+def test_good_levels():
+    assert parse_levels("1,2,4") == (1, 2, 4)
+    assert parse_levels(" 1, 3 ") == (1, 3)
+    assert parse_levels("2,4,8") == (2, 4, 8)
+    assert check_levels([2, 3]) == (2, 3)
+    assert check_levels((4, 6)) == (4, 6)
+    with pytest.raises(InputError, match="integers"):
+        check_levels([1.0, 2.0])
+
+
+# --------------------------------------------------------------------------------------------
+# The study
+def test_refining_reduces_the_shadow_rows_error(hollow_study):
+    """The shadow row is the exact part of IVROM's model (single scattering without the
+    specular term): what is left of its error is discretization, which refining removes."""
+    shadow = hollow_study.row("shadow").levels
+    assert shadow[1].relmse_corrected < 0.5 * shadow[0].relmse_corrected
+    # Both levels scored the same pixels of the same reference.
+    first, second = hollow_study.comparisons
+    assert (first.mask == second.mask).all()
+    assert first.reference_key == second.reference_key == hollow_study.reference["key"]
+
+
+def test_json_has_exactly_the_documented_shape(hollow_study):
+    data = hollow_study.to_json()
+    jsonschema.validate(data, converge_schema())
+    assert set(data) == {"rows", "reference", "scene", "levels"}
+    assert data["scene"] == "hollow" and data["levels"] == [1, 2]
+    assert set(data["reference"]) == {"spp", "passes", "variant", "key", "cached"}
+    assert data["reference"]["spp"] == SPP and data["reference"]["passes"] == PASSES
+    assert list(data["rows"]) == ["shadow", "direct"]
+    for row in data["rows"].values():
+        assert set(row) == {
+            "levels",
+            "order",
+            "continuum",
+            "discretization",
+            "converged",
+            "order_assumed",
+            "relmse_floor",
+        }
+        assert [lv["refine"] for lv in row["levels"]] == [1, 2]
+        for lv in row["levels"]:
+            assert set(lv) == {"refine", "relmse_corrected", "energy_ratio", "seconds"}
+            assert lv["seconds"] > 0
+        for key in ("order", "continuum", "discretization", "converged", "order_assumed"):
+            assert set(row[key]) == set(QUANTITIES)
+        # Two levels: first order assumed, and the split adds up to the level-1 value.
+        assert row["order"] == {"relmse_corrected": 1.0, "energy_ratio": 1.0}
+        assert row["order_assumed"] == {"relmse_corrected": True, "energy_ratio": True}
+        for q in QUANTITIES:
+            total = row["continuum"][q] + row["discretization"][q]
+            assert total == pytest.approx(row["levels"][0][q], abs=1e-12)
+        assert row["relmse_floor"] > 0
+    json.dumps(data, allow_nan=False)
+
+
+def test_plot_text_is_legible(hollow_study):
+    from matplotlib.text import Text
+
+    fig = row_figure(hollow_study, "shadow")
+    sizes = [t.get_fontsize() for t in fig.findobj(Text) if t.get_text()]
+    assert sizes and min(sizes) >= 8
+
+
+def test_three_levels_on_a_tiny_slab(cache_dir):
+    scene = load_scene("slab", ["camera.width=16", "camera.height=16", "volume.shape=[16,16,16]"])
+    study = converge(
+        scene,
+        levels=(1, 2, 4),
+        rows=["shadow"],
+        spp=64,
+        passes=4,
+        seed=0,
+        cache_dir=cache_dir,
+        progress=False,
+    )
+    row = study.row("shadow")
+    assert [lv.refine for lv in row.levels] == [1, 2, 4]
+    for q in QUANTITIES:
+        ex = row.extrapolations[q]
+        assert ex.order_assumed is False
+        expected = richardson(row.values(q), 2.0)
+        assert ex == expected
+        if ex.order is not None:
+            assert math.isfinite(ex.order) and math.isfinite(ex.continuum)
+    jsonschema.validate(study.to_json(), converge_schema())
+
+
+def test_without_the_cache_the_reference_is_rendered_once_and_not_stored(tmp_path, capsys):
+    scene = load_scene("slab", ["camera.width=16", "camera.height=16", "volume.shape=[16,16,16]"])
+    study = converge(
+        scene,
+        levels=(1, 2),
+        rows=["absorption"],
+        spp=16,
+        passes=4,
+        seed=3,
+        cache_dir=tmp_path,
+        use_cache=False,
+        progress=True,
+    )
+    notes = [ln for ln in capsys.readouterr().err.splitlines() if "ivrom converge" in ln]
+    assert [n.split()[2:4] for n in notes] == [["level", "1:"], ["level", "2:"]]
+    assert study.reference["cached"] is False
+    first, second = study.comparisons
+    assert second.reference is not first.reference
+    assert (second.reference.mean["multiple"] == first.reference.mean["multiple"]).all()
+    assert list(tmp_path.iterdir()) == []
+
+
+# --------------------------------------------------------------------------------------------
+# Command line
+def _argv(out, *extra):
+    sets = [a for kv in HOLLOW for a in ("--set", kv)]
+    return [
+        "converge",
+        "hollow",
+        *sets,
+        "--spp",
+        str(SPP),
+        "--passes",
+        str(PASSES),
+        "--out",
+        str(out),
+        *extra,
+    ]
+
+
+def test_cli_json_and_files(tmp_path, cache_dir, capsys):
+    out = tmp_path / "cv"
+    assert main(_argv(out, "--levels", "1,2", "--cache-dir", str(cache_dir), "--json")) == 0
+    printed = json.loads(capsys.readouterr().out)
+    data = json.loads((out / "converge.json").read_text())
+    assert printed == data
+    jsonschema.validate(data, converge_schema())
+    assert list(data["rows"]) == [r.name for r in ROWS]
+    expected = {"converge.json"}
+    expected |= {f"converge-{r.name}.{ext}" for r in ROWS for ext in ("png", "svg")}
+    assert {p.name for p in out.iterdir()} == expected
+    # 8 × 3.4 in at 150 dpi.
+    assert matplotlib.image.imread(out / "converge-shadow.png").shape[:2] == (510, 1200)
+    assert "<svg" in (out / "converge-shadow.svg").read_text()
+
+
+def test_cli_table(tmp_path, cache_dir, capsys):
+    out = tmp_path / "cv"
+    argv = _argv(out, "--levels", "1,2", "--rows", "shadow", "--cache-dir", str(cache_dir))
+    assert main(argv) == 0
+    table = capsys.readouterr().out.splitlines()
+    assert table[0].split()[:4] == ["row", "quantity", "m=1", "m=2"]
+    assert table[1].split()[:2] == ["shadow", "relmse_corrected"]
+    assert "order assumed" in table[-1]
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--levels", "1,0"], "--levels"),
+        (["--levels", "2,1"], "strictly increasing"),
+        (["--levels", "a"], "'a'"),
+        (["--levels", "1,2,5"], "constant ratio"),
+        (["--rows", "shadow,glow"], "unknown row 'glow'"),
+        # 2100 pixels × level 8 exceeds the scene's 16384 pixels per axis.
+        (["--levels", "1,8", "--set", "camera.width=2100"], "refine"),
+    ],
+)
+def test_cli_bad_input_is_one_line_and_writes_nothing(tmp_path, capsys, extra, message):
+    out = tmp_path / "cv"
+    # A cache folder of its own: a check that failed to fail must not fill the user's cache.
+    assert main(_argv(out, *extra, "--cache-dir", str(tmp_path / "cache"))) == 2
+    captured = capsys.readouterr()
+    assert message in captured.err and captured.err.count("\n") == 1
+    assert captured.out == ""
+    assert not out.exists()
+
+
+def test_richardson_does_not_trust_orders_below_the_minimum():
+    # The phantom's shadow energy ratio at levels 1, 2, 4: differences 0.0047, 0.0044 would give
+    # p = 0.1 and an extrapolation to 1.04, far beyond the data.
+    ex = richardson([0.9895, 0.9942, 0.9986], 2.0)
+    assert ex.order is None and ex.continuum == 0.9986 and ex.converged is False
