@@ -48,6 +48,8 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     from reference.cli import resolve_reference_flags
 
     scene = scene_from_args(args)
+    if args.refine is not None:
+        scene = scene.with_overrides([f"ivrom.refine={args.refine}"])
     rows = [r.strip() for r in args.rows.split(",")] if args.rows else None
     select_rows(rows)
     out = Path(args.out or f"results/{scene.name}-{scene.content_hash()}")
@@ -170,6 +172,13 @@ def add_experiment_commands(sub) -> None:
     )
     p.add_argument("--seed", type=int, help="reference seed (default: reference.seed)")
     p.add_argument("--rows", help="comma-separated rows (default: all)")
+    p.add_argument(
+        "--refine",
+        type=_positive_int,
+        metavar="M",
+        help="render IVROM at refinement level M (ivrom.refine; cost about M^3; default: the "
+        "scene's)",
+    )
     p.add_argument("--variant", help="Mitsuba variant (default: best that works)")
     p.add_argument("--threads", type=_positive_int, help="DrJit threads")
     p.add_argument("--no-cache", action="store_true", help="render the reference anew")

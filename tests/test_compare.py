@@ -165,3 +165,16 @@ def test_metrics_command_bad_inputs(tmp_path, capsys):
     assert main(["metrics", str(tmp_path / "ref.exr"), str(tmp_path / "ref.exr")]) == 0
     captured = capsys.readouterr()
     assert "unknown" in captured.out and "relmse" in captured.out
+
+
+def test_compare_refine_renders_ivrom_at_that_level(tmp_path, cache_dir, capsys):
+    out = tmp_path / "out"
+    args = ["compare", "slab", "--set", "camera.width=16", "--set", "camera.height=16"]
+    args += ["--rows", "shadow", "--spp", "16", "--passes", "4", "--cache-dir", str(cache_dir)]
+    assert main([*args, "--refine", "2", "--out", str(out), "--json"]) == 0
+    metrics = json.loads(capsys.readouterr().out)
+    assert metrics["rows"][0]["name"] == "shadow"
+    assert main([*args, "--refine", "9", "--out", str(tmp_path / "bad")]) == 2
+    err = capsys.readouterr().err
+    assert "ivrom.refine must be an integer in 1..8" in err and err.count("\n") == 1
+    assert not (tmp_path / "bad").exists()
