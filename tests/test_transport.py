@@ -157,3 +157,89 @@ def test_reference_error_bars_hold_at_albedo_099():
     (m0, e0), (m1, e1) = runs
     assert abs(m0 - m1) <= SIGMAS * math.hypot(e0, e1)
     assert abs(e1 / e0 - 1.0) <= STDERR_RATIO_TOLERANCE
+
+
+# -- IVROM's shadow term (``direct`` with w_D = 0) against the same closed forms -------------
+
+#: IVROM integrates the light's decay inside each slab exactly for piecewise-constant media
+#: (docs/design.md §2): on a homogeneous slab whose faces lie in the slice planes of the view
+#: and of the light only float32 rounding over the slabs is left.
+IVROM_EXACT_RTOL = 1e-4
+
+#: (light angle, view angle, light from behind): faces parallel to the view's and the light's
+#: slices (both principal axes are z), on both sides and from behind.
+IVROM_ALIGNED = {
+    "light40": (40.0, 0.0, False),
+    "light-35-view30": (-35.0, 30.0, False),
+    "light20-view35": (20.0, 35.0, False),
+    "behind-light30-view30": (30.0, -30.0, True),
+}
+
+
+def _ivrom_slab_error(theta_l, theta_v, behind, tau, mode, refine=1):
+    from ivrom import render
+
+    d_l = _direction(theta_l, 1.0 if behind else -1.0)
+    d_v = _direction(theta_v, -1.0)
+    # 16 voxels deep: up to 0.625 optical depth per voxel, 1.25 along a 60° light.
+    scene = _slab_scene(
+        thickness_vox=16,
+        lateral_vox=48,
+        spacing=(1.0, 1.0),
+        sigma_t=tau / 16,
+        omega=0.8,
+        d_l=d_l,
+        d_v=d_v,
+        extent=4.0,
+        px=4,
+    ).with_overrides(
+        [
+            "ivrom.w_direct=0",
+            "ivrom.w_indirect=0",
+            f"ivrom.light_mode={mode}",
+            f"ivrom.refine={refine}",
+            # Early termination's bound is relative to a white emitter: from behind at τ = 10
+            # the whole signal is 1e-4 of that, so the cut would be a visible share of it.
+            "ivrom.early_termination=0",
+        ]
+    )
+    image = render(scene, "direct").image[..., 0]
+    form = single_scattering_transmitted if behind else single_scattering_reflected
+    expected = form(tau, 0.8, 1.0 / (4.0 * math.pi), abs(d_l[2]), abs(d_v[2]))
+    return float(image.mean()) / expected - 1.0
+
+
+@pytest.mark.parametrize("mode", ["interleaved", "volume"])
+@pytest.mark.parametrize("tau", [0.1, 1.0, 10.0])
+@pytest.mark.parametrize("geometry", list(IVROM_ALIGNED))
+def test_ivrom_shadow_term_is_exact_on_slabs_in_both_light_modes(geometry, tau, mode):
+    err = _ivrom_slab_error(*IVROM_ALIGNED[geometry], tau, mode)
+    assert abs(err) <= IVROM_EXACT_RTOL, err
+
+
+#: Faces oblique to the slices: the light at 60° (its principal axis turns to x, the slab's top
+#: face cuts its slices) or the view at 60°. Within a voxel of such a face the field is sampled at
+#: the voxel grid, and the light's depth bends at the face between two light rays, so level 1 is
+#: off by up to 14 % at τ = 10 (0.625 per voxel; 0.2 % at τ = 1). Refining must remove it:
+#: measured at levels 1, 2, 4: −13.8, −4.8, −1.5 % (light 60°, volume); +0.9, +0.2, +0.1 % (view
+#: 60°); −10.5, −4.3, −1.3 % (both, interleaved). Each level at most half the previous error.
+IVROM_OBLIQUE = {
+    "light60-volume": (60.0, 0.0, False, "volume"),
+    "view60-volume": (0.0, 60.0, False, "volume"),
+    "light60-view-60-interleaved": (60.0, -60.0, False, "interleaved"),
+}
+
+
+@pytest.mark.parametrize("case", list(IVROM_OBLIQUE))
+def test_ivrom_shadow_term_converges_with_refine_at_oblique_faces(case):
+    theta_l, theta_v, behind, mode = IVROM_OBLIQUE[case]
+    e1 = _ivrom_slab_error(theta_l, theta_v, behind, 10.0, mode, refine=1)
+    e2 = _ivrom_slab_error(theta_l, theta_v, behind, 10.0, mode, refine=2)
+    assert abs(e2) <= 0.5 * abs(e1), (e1, e2)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", list(IVROM_OBLIQUE))
+def test_ivrom_shadow_term_at_level_4_is_within_2_percent_at_oblique_faces(case):
+    theta_l, theta_v, behind, mode = IVROM_OBLIQUE[case]
+    assert abs(_ivrom_slab_error(theta_l, theta_v, behind, 10.0, mode, refine=4)) <= 0.02
