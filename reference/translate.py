@@ -18,8 +18,10 @@ whole box (docs/design.md §4), so the layout here skips what the scene does not
   touched the face the camera ray skipped that layer's optical depth and the light did not (−0.95 %,
   4.6 σ, on a 16³ slab of optical depth 1.6 scaled ×0.001). Mitsuba's heterogeneous medium samples
   collisions only inside its grid's box (``intersect_aabb`` of σ_t), so the margin is air and the
-  field inside the box is unchanged; measured: the same slab within 0.3 σ at every scale, and no
-  black pixels at optical depth 160 (docs/design.md §4.1).
+  field inside the box is unchanged, provided no camera ray direction has a zero component
+  (:func:`tilt_off_axes`); measured: the same slab within 0.3 σ at every scale, the slab's
+  silhouette as the box's coverage of each pixel, and no black pixels at optical depth 160
+  (docs/design.md §4.1).
 - *bricks*: the cropped region is split into cubes of ``b³`` voxels, each a null-BSDF cube with its
   own medium and majorant; bricks whose field is zero everywhere are left out. Each brick's grid
   holds its own voxels plus a one-voxel halo, so that trilinear lookups near its faces blend with
@@ -64,6 +66,7 @@ __all__ = [
     "integrator_dict",
     "layout_cost",
     "plan_layout",
+    "tilt_off_axes",
     "to_mitsuba_dict",
     "translate",
 ]
@@ -442,6 +445,43 @@ def box_matrices(
     return cube, grid
 
 
+#: Smallest |component| of the camera's ray direction given to Mitsuba (:func:`tilt_off_axes`).
+MIN_RAY_COMPONENT = 1e-6
+
+
+def tilt_off_axes(sensor: np.ndarray) -> np.ndarray:
+    """The orthographic sensor's ``to_world`` with no ray direction component exactly zero.
+
+    Mitsuba 3.9's heterogeneous medium finds where a ray meets its grid's box with a slab test
+    that lets a ray through when a component of its direction is exactly zero and its origin lies
+    outside the box along that axis (measured: a ray along −z at y = 17 "hits" the box
+    y ∈ [−16, 16]). Such camera rays, through the air margin beside the grid (module notes),
+    would then sample the clamped grid there, extending the medium by the margin: +3 % on an
+    axis-aligned slab's silhouette. A tilt of ``MIN_RAY_COMPONENT`` radians at most per axis
+    moves a ray by ``1e-6`` of the camera's distance (a thousandth of a voxel at most) and makes
+    the test exact. Right and up stay orthogonal to the new direction.
+
+    Parameters
+    ----------
+    sensor : ndarray, shape (4, 4)
+        Columns ``(−right·e/2, up·e/2, d_v, origin)`` (:func:`ivrom.frames.mitsuba_transforms`).
+    """
+    m = np.array(sensor, dtype=float)
+    d = m[:3, 2] / np.linalg.norm(m[:3, 2])
+    if np.all(np.abs(d) >= MIN_RAY_COMPONENT):
+        return m
+    d = np.where(np.abs(d) < MIN_RAY_COMPONENT, MIN_RAY_COMPONENT, d)
+    d /= np.linalg.norm(d)
+    x, y = m[:3, 0], m[:3, 1]
+    sx, sy = np.linalg.norm(x), np.linalg.norm(y)
+    x = x - (x @ d) * d
+    x /= np.linalg.norm(x)
+    y = y - (y @ d) * d - (y @ x) * x
+    y /= np.linalg.norm(y)
+    m[:3, 0], m[:3, 1], m[:3, 2] = x * sx, y * sy, d
+    return m
+
+
 def integrator_dict(integrator: str, max_depth: int, rr_depth: int = 5) -> dict[str, Any]:
     """The integrator's dict: ``max_depth = 2`` is single scattering, ``-1`` unbounded with
     Russian roulette from ``rr_depth`` on (docs/design.md §4)."""
@@ -522,7 +562,7 @@ def translate(
         "integrator": integrator_dict(integrator, max_depth, rr_depth),
         "sensor": {
             "type": "orthographic",
-            "to_world": mi.ScalarTransform4f(frames["sensor"]),
+            "to_world": mi.ScalarTransform4f(tilt_off_axes(frames["sensor"])),
             "near_clip": float(frames["near_clip"]),
             "far_clip": float(frames["far_clip"]),
             "film": {

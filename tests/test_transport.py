@@ -243,3 +243,31 @@ def test_ivrom_shadow_term_converges_with_refine_at_oblique_faces(case):
 def test_ivrom_shadow_term_at_level_4_is_within_2_percent_at_oblique_faces(case):
     theta_l, theta_v, behind, mode = IVROM_OBLIQUE[case]
     assert abs(_ivrom_slab_error(theta_l, theta_v, behind, 10.0, mode, refine=4)) <= 0.02
+
+
+def test_reference_silhouette_is_the_box_coverage_of_each_pixel():
+    # Head-on light and view: single scattering has no lateral transport, so each pixel is the
+    # interior radiance times the fraction of its square the box covers. Axis-aligned camera
+    # rays beside the grid once sampled the clamped grid in the cube's air margin (+3 % on a
+    # 32³ slab's sum; reference/translate.py, tilt_off_axes).
+    n, px, tau = 16, 16, 1.6
+    scene = load_scene(
+        "slab",
+        [
+            f"volume.shape=[{n},{n},{n}]",
+            f"transfer.sigma_t=[0.0,{tau / n}]",
+            f"camera.width={px}",
+            f"camera.height={px}",
+        ],
+    )
+    r = render_reference(scene, spp=4096, passes=8, seed=5, max_depth=2, progress=False)
+    extent = 2.0 * (n / 2) * math.sqrt(3.0)
+    edges = -extent / 2 + extent / px * np.arange(px + 1)
+    cover = np.clip(
+        (np.minimum(edges[1:], n / 2) - np.maximum(edges[:-1], -n / 2)) * px / extent, 0, 1
+    )
+    interior = 0.8 / (4.0 * math.pi) * -math.expm1(-2.0 * tau) / 2.0
+    expected = float(np.outer(cover, cover).sum()) * interior
+    m = r.mean["single"][..., 0].astype(np.float64)
+    se = float(np.sqrt(np.sum(r.stderr["single"][..., 0].astype(np.float64) ** 2)))
+    assert abs(m.sum() - expected) <= SIGMAS * se + MODEL_RTOL * expected, (m.sum(), expected, se)
