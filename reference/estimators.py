@@ -58,7 +58,8 @@ SINGLE_DEPTH = 2
 #: Bumped whenever the estimators or the mapping of a scene onto Mitsuba (ivrom.frames) change
 #: meaning; part of the cache key. 2: the paper's view angles became the camera's own rotations.
 #: 3: air between the medium and every cube face; the roulette rule of :func:`roulette`.
-FORMAT_VERSION = 3
+#: 4: the sensor tilted off exact axis directions (reference.translate.tilt_off_axes).
+FORMAT_VERSION = 4
 
 #: volpath keeps a path at Russian roulette with probability ``min(max throughput, 0.95)``.
 RR_SURVIVAL_CAP = 0.95
