@@ -5,7 +5,7 @@ Li et al. 2008, §4 (3): absorption + emission, with the direct term lit by the 
 when the light travels the view's way through the slices, back to front with the over operator
 when it comes from behind (§4 (3)), so the light always propagates from its own side.
 
-Speed (README, Performance): each slab touches only the pixels that can see its non-zero voxels
+Speed (docs/performance.md): each slab touches only the pixels that can see its non-zero voxels
 (the slice's box, tightened per row band by the first and last non-zero column of its rows:
 Lacroute's transparent runs at both ends of each scanline band), and only rays still open. The
 intermediate image is split into fixed row bands that threads composite side by side: NumPy
