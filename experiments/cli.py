@@ -10,10 +10,16 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from ivrom.atomic import make_output_folder
 from ivrom.cli import add_scene_arguments, check_writable, scene_from_args
 from ivrom.errors import InputError
 
-__all__ = ["add_experiment_commands", "metrics_schema", "validate_metrics_json"]
+__all__ = [
+    "add_experiment_commands",
+    "add_reference_flags",
+    "metrics_schema",
+    "validate_metrics_json",
+]
 
 
 def metrics_schema() -> dict[str, Any]:
@@ -53,10 +59,7 @@ def _cmd_compare(args: argparse.Namespace) -> int:
     rows = [r.strip() for r in args.rows.split(",")] if args.rows else None
     select_rows(rows)
     out = Path(args.out or f"results/{scene.name}-{scene.content_hash()}")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise InputError(f"cannot create output folder {out}: {e.strerror or e}") from None
+    make_output_folder(out)
     check_writable(out / "metrics.json")
     flags = resolve_reference_flags(args, scene)
     comparison = compare(
@@ -149,6 +152,28 @@ def _cmd_metrics(args: argparse.Namespace) -> int:
     return 0
 
 
+def add_reference_flags(p: argparse.ArgumentParser, *, no_cache: str) -> None:
+    """The reference's flags of every command that compares against one: ``--spp``,
+    ``--passes``, ``--seed`` (defaults from the scene's ``[reference]``, resolved by
+    :func:`reference.cli.resolve_reference_flags`), ``--variant``, ``--threads``, ``--no-cache``
+    (with its help text) and ``--cache-dir``."""
+    from reference.cli import _add_cache_dir
+
+    p.add_argument(
+        "--spp", type=_positive_int, help="reference spp, total (default: reference.spp)"
+    )
+    p.add_argument(
+        "--passes",
+        type=_positive_int,
+        help="independent reference passes (default: reference.passes)",
+    )
+    p.add_argument("--seed", type=int, help="reference seed (default: reference.seed)")
+    p.add_argument("--variant", help="Mitsuba variant (default: best that works)")
+    p.add_argument("--threads", type=_positive_int, help="DrJit threads")
+    p.add_argument("--no-cache", action="store_true", help=no_cache)
+    _add_cache_dir(p)
+
+
 def add_experiment_commands(sub) -> None:
     """Register ``compare``, ``converge``, ``metrics``, ``bench``, ``regress`` and ``calibrate``
     on the ``ivrom`` parser."""
@@ -160,17 +185,6 @@ def add_experiment_commands(sub) -> None:
     )
     add_scene_arguments(p, optional=True)
     p.add_argument("--out", help="output folder (default results/SCENE-HASH)")
-    p.add_argument(
-        "--spp",
-        type=_positive_int,
-        help="reference spp, total (default: the scene's reference.spp)",
-    )
-    p.add_argument(
-        "--passes",
-        type=_positive_int,
-        help="independent reference passes (default: reference.passes)",
-    )
-    p.add_argument("--seed", type=int, help="reference seed (default: reference.seed)")
     p.add_argument("--rows", help="comma-separated rows (default: all)")
     p.add_argument(
         "--refine",
@@ -179,10 +193,7 @@ def add_experiment_commands(sub) -> None:
         help="render IVROM at refinement level M (ivrom.refine; cost about M^3; default: the "
         "scene's)",
     )
-    p.add_argument("--variant", help="Mitsuba variant (default: best that works)")
-    p.add_argument("--threads", type=_positive_int, help="DrJit threads")
-    p.add_argument("--no-cache", action="store_true", help="render the reference anew")
-    _add_cache_dir(p)
+    add_reference_flags(p, no_cache="render the reference anew")
     p.add_argument("--json", action="store_true", help="print metrics.json on stdout")
     p.set_defaults(func=_cmd_compare)
 
@@ -255,10 +266,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
     cfg = PRESETS["quick" if args.quick else "full"]
     out = Path(args.out or f"results/bench-{cfg.name}")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise InputError(f"cannot create output folder {out}: {e.strerror or e}") from None
+    make_output_folder(out)
     check_writable(out / "bench.json")
     data = run_bench(cfg, out, cache_dir=args.cache_dir)
     if args.json:
@@ -292,7 +300,6 @@ def _cmd_regress(args: argparse.Namespace) -> int:
 
 def _add_calibrate_command(sub) -> None:
     """Register ``calibrate`` (its work lives in :mod:`experiments.calibrate`)."""
-    from reference.cli import _add_cache_dir
 
     p = sub.add_parser(
         "calibrate",
@@ -318,21 +325,13 @@ def _add_calibrate_command(sub) -> None:
         help="mean relMSE or HDR-FLIP over the training views (default relmse)",
     )
     p.add_argument("--out", help="calibrated scene TOML (default SCENE-calibrated.toml)")
-    p.add_argument("--spp", type=_positive_int, help="reference spp (default: reference.spp)")
-    p.add_argument(
-        "--passes", type=_positive_int, help="reference passes (default: reference.passes)"
-    )
-    p.add_argument("--seed", type=int, help="reference seed (default: reference.seed)")
     p.add_argument(
         "--max-evals",
         type=_positive_int,
         default=200,
         help="evaluation cap of each Powell run (default 200)",
     )
-    p.add_argument("--variant", help="Mitsuba variant (default: best that works)")
-    p.add_argument("--threads", type=_positive_int, help="DrJit threads")
-    p.add_argument("--no-cache", action="store_true", help="render the references anew")
-    _add_cache_dir(p)
+    add_reference_flags(p, no_cache="render the references anew")
     p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
     p.set_defaults(func=_cmd_calibrate)
 

@@ -43,6 +43,7 @@ from pathlib import Path
 from typing import Any
 
 from experiments.compare import ROW_NAMES, Comparison, compare, select_rows
+from ivrom.atomic import make_output_folder
 from ivrom.errors import InputError
 from ivrom.refinement import MAX_REFINE
 from ivrom.scene import Scene
@@ -691,9 +692,8 @@ def format_table(convergence: Convergence) -> list[str]:
 # Command line
 def add_converge_command(sub) -> None:
     """Register ``converge`` on the ``ivrom`` parser."""
-    from experiments.cli import _positive_int
+    from experiments.cli import add_reference_flags
     from ivrom.cli import add_scene_arguments
-    from reference.cli import _add_cache_dir
 
     p = sub.add_parser(
         "converge",
@@ -714,19 +714,7 @@ def add_converge_command(sub) -> None:
     )
     p.add_argument("--rows", help=f"comma-separated rows (default: all of {', '.join(ROW_NAMES)})")
     p.add_argument("--out", help="output folder (default results/SCENE-converge-HASH)")
-    p.add_argument(
-        "--spp", type=_positive_int, help="reference spp, total (default: reference.spp)"
-    )
-    p.add_argument(
-        "--passes", type=_positive_int, help="reference passes (default: reference.passes)"
-    )
-    p.add_argument("--seed", type=int, help="reference seed (default: reference.seed)")
-    p.add_argument("--variant", help="Mitsuba variant (default: best that works)")
-    p.add_argument("--threads", type=_positive_int, help="DrJit threads")
-    p.add_argument(
-        "--no-cache", action="store_true", help="render the reference anew (once), store nothing"
-    )
-    _add_cache_dir(p)
+    add_reference_flags(p, no_cache="render the reference anew (once), store nothing")
     p.add_argument("--json", action="store_true", help="print converge.json on stdout")
     p.set_defaults(func=_cmd_converge)
 
@@ -745,10 +733,7 @@ def _cmd_converge(args: argparse.Namespace) -> int:
         scene.with_overrides([f"ivrom.refine={m}"])
     flags = resolve_reference_flags(args, scene)
     out = Path(args.out or f"results/{scene.name}-converge-{scene.content_hash()}")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise InputError(f"cannot create output folder {out}: {e.strerror or e}") from None
+    make_output_folder(out)
     check_writable(out / "converge.json")
     result = converge(
         scene,

@@ -799,15 +799,11 @@ def add_stress_command(sub) -> None:
 
 
 def _cmd_stress(args) -> int:
-    from ivrom.atomic import write_text_atomic
+    from ivrom.atomic import make_output_folder, write_text_atomic
     from ivrom.cli import check_writable
-    from ivrom.errors import InputError
 
     out = Path(args.out or f"results/stress-{'quick' if args.quick else 'full'}")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise InputError(f"cannot create output folder {out}: {e.strerror or e}") from None
+    make_output_folder(out)
     target = check_writable(out / "stress.json")
     data = run_stress(quick=args.quick)
     write_text_atomic(target, json.dumps(data, indent=2) + "\n")

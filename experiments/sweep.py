@@ -64,7 +64,7 @@ from typing import Any
 
 import numpy as np
 
-from ivrom.atomic import write_text_atomic
+from ivrom.atomic import make_output_folder, write_text_atomic
 from ivrom.errors import InputError
 from ivrom.scene import Scene, builtin_scenes, load_scene, scene_from_dict
 
@@ -801,10 +801,7 @@ def run_sweep(
 
     t0 = time.perf_counter()
     out = Path(out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise InputError(f"cannot create output folder {out}: {e.strerror or e}") from None
+    make_output_folder(out)
     points = _unique(spec.points())
     write_text_atomic(out / SPEC_FILE, json.dumps(spec.to_json(), indent=1) + "\n")
     if fresh:
@@ -1003,10 +1000,7 @@ def _cmd_sweep(args) -> int:
     if args.quick:
         spec = spec.quick_version()
     out = args.out or Path("results") / (spec.name + ("-quick" if spec.quick else ""))
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise InputError(f"cannot create output folder {out}: {e.strerror or e}") from None
+    make_output_folder(out)
     check_writable(out / RESULTS_FILE)
     summary = run_sweep(
         spec,

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from ivrom.errors import InputError
 
-__all__ = ["atomic_path", "check_writable", "write_text_atomic"]
+__all__ = ["atomic_path", "check_writable", "make_output_folder", "write_text_atomic"]
 
 
 def check_writable(path: str | Path) -> Path:
@@ -28,6 +28,22 @@ def check_writable(path: str | Path) -> Path:
         raise InputError(f"output folder {parent} is not writable")
     if path.is_dir():
         raise InputError(f"output {path} is a directory")
+    return path
+
+
+def make_output_folder(path: str | Path) -> Path:
+    """Create an output folder (and its parents) if needed, before any work.
+
+    Raises
+    ------
+    InputError
+        It cannot be created (named with the reason).
+    """
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InputError(f"cannot create output folder {path}: {e.strerror or e}") from None
     return path
 
 

@@ -289,12 +289,12 @@ def _render_refined(scene: Scene, model: str, fast: FastPaths | None, progress) 
     with the NumPy engine, each output pixel the mean of its ``m × m`` fine pixels."""
     m = scene.ivrom.refine
     prepared = prepare_refined(scene, m)
-    coarse_geometry = prepare(scene).geometry
+    # The fine grid fills the coarse box, so its bounding sphere (the default extent) is the same.
     camera = replace(
         scene.camera,
         width=scene.camera.width * m,
         height=scene.camera.height * m,
-        extent=scene.view(coarse_geometry).extent,
+        extent=scene.view(prepared.geometry).extent,
     )
     ivrom = replace(scene.ivrom, refine=1, engine="numpy")
     volume = replace(scene.volume, shape=prepared.v.shape, spacing=prepared.spacing)
