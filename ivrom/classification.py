@@ -12,23 +12,20 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ivrom.equations import transfer as transfer_equation
 from ivrom.scene import Transfer
+from ivrom.shearwarp import slice_axes
 
 __all__ = [
     "AxisLayout",
     "Classified",
     "TransferTable",
-    "alpha_from_sigma",
     "as_float32",
     "as_storage",
     "build_layout",
     "classify",
-    "direct_weight",
     "gradient",
-    "indirect_weight",
-    "opacity_correction",
     "power",
-    "shading_factor",
     "slice_shading",
     "transfer_table",
 ]
@@ -65,35 +62,11 @@ def classify(v: np.ndarray, transfer: Transfer) -> Classified:
     transfer : Transfer
         Control points ``values`` with ``sigma_t`` (1 / world unit) and ``albedo`` (RGB).
     """
-    xp = np.asarray(transfer.values, dtype=np.float64)
-    sigma_t = np.interp(v, xp, np.asarray(transfer.sigma_t)).astype(np.float32)
-    albedo_pts = np.asarray(transfer.albedo, dtype=np.float64)
-    albedo = np.stack(
-        [np.interp(v, xp, albedo_pts[:, c]).astype(np.float32) for c in range(3)], axis=-1
-    )
+    s, a = transfer_equation(transfer.values, transfer.sigma_t, transfer.albedo, v)
+    sigma_t = s.astype(np.float32)
+    albedo = a.astype(np.float32)
     sigma_i = (sigma_t * np.float32(transfer.sigma_i_ratio)).astype(np.float32)
     return Classified(sigma_t=sigma_t, albedo=albedo, sigma_i=sigma_i)
-
-
-def alpha_from_sigma(sigma: np.ndarray, ds: float) -> np.ndarray:
-    """Opacity of a homogeneous segment: ``α = 1 − exp(−σ Δs)``.
-
-    Li et al. 2008, eq. (15): the transmittance of a segment is ``t_i = exp(−τ Δx)``, and
-    ``α = 1 − T``. With ``Δs`` = one voxel this is the paper's lookup table; σ in 1 / world unit,
-    ``ds`` in world units.
-    """
-    return -np.expm1(-np.asarray(sigma) * np.float32(ds))
-
-
-def opacity_correction(alpha0: np.ndarray, ds_ratio: float) -> np.ndarray:
-    """Opacity at sample spacing ``Δs`` from the table at ``Δs₀``: ``α' = 1 − (1 − α)^{Δs/Δs₀}``.
-
-    Li et al. 2008, §4 (1) (Lacroute's correction for sheared rays). Computed through logs so that
-    α → 1 and tiny α stay accurate.
-    """
-    a = np.clip(np.asarray(alpha0, dtype=np.float64), 0.0, 1.0)
-    with np.errstate(divide="ignore"):
-        return -np.expm1(np.log1p(-a) * ds_ratio)
 
 
 def gradient(v: np.ndarray, spacing_zyx: tuple[float, float, float]) -> np.ndarray:
@@ -114,63 +87,6 @@ def gradient(v: np.ndarray, spacing_zyx: tuple[float, float, float]) -> np.ndarr
         for a, g in zip(axes, grads, strict=True):
             comps[2 - a] = g.astype(np.float32)
     return np.stack(comps, axis=-1)
-
-
-def direct_weight(grad_norm: np.ndarray, factor: float) -> np.ndarray:
-    """``w_D ∝ |∇v|`` (Li et al. 2008, §4 (2)), scaled to [0, 1] by the volume's maximum, times
-    the user's factor, clipped to [0, 1] so that eq. (10)'s ``1 − w`` stays a weight."""
-    peak = float(grad_norm.max()) if grad_norm.size else 0.0
-    if peak <= 0.0 or factor == 0.0:
-        return np.zeros_like(grad_norm, dtype=np.float32)
-    return np.clip(grad_norm * np.float32(factor / peak), 0.0, 1.0).astype(np.float32)
-
-
-def indirect_weight(v: np.ndarray, factor: float) -> np.ndarray:
-    """``w_I ∝ v`` (Li et al. 2008, §4 (2)), scaled to [0, 1] by the volume's range from
-    ``min(v, 0)`` (so ``v / max v`` for non-negative data), times the factor, clipped to [0, 1]."""
-    lo = min(float(v.min()), 0.0)
-    span = float(v.max()) - lo
-    if span <= 0.0 or factor == 0.0:
-        return np.zeros(v.shape, dtype=np.float32)
-    return np.clip((v - np.float32(lo)) * np.float32(factor / span), 0.0, 1.0).astype(np.float32)
-
-
-def shading_factor(
-    grad: np.ndarray,
-    w_d: np.ndarray,
-    to_light: np.ndarray,
-    to_viewer: np.ndarray,
-    specular_exponent: float,
-) -> np.ndarray:
-    """Eq. (10)'s ``(1 − w) + w p_D`` with eq. (8)'s gradient phase function.
-
-    Li et al. 2008, eq. (8): ``p_D = |N·ω'| + |N·h|^n`` with ``h = (ω + ω')/|ω + ω'|``, ω' towards
-    the light and ω towards the viewer. Eq. (8) is not normalized like a phase function; it is
-    used as printed and the comparison measures what that costs (docs/design.md §6). Where the
-    gradient vanishes the normal is undefined, but there ``w = 0`` and the factor is 1.
-
-    Parameters
-    ----------
-    grad : ndarray, shape (..., 3)
-        Gradient, world ``(x, y, z)``.
-    w_d : ndarray, shape (...)
-        Weights in [0, 1].
-    to_light, to_viewer : ndarray, shape (3,)
-        Unit vectors ω' and ω.
-
-    Returns
-    -------
-    ndarray, shape (...), float32
-    """
-    norm = np.linalg.norm(grad, axis=-1)
-    safe = np.where(norm > 0, norm, 1.0).astype(np.float32)
-    h = np.asarray(to_light, dtype=float) + np.asarray(to_viewer, dtype=float)
-    hn = np.linalg.norm(h)
-    h = h / hn if hn > 0 else np.zeros(3)
-    n_dot_l = np.abs(grad @ np.asarray(to_light, dtype=np.float32)) / safe
-    n_dot_h = np.abs(grad @ h.astype(np.float32)) / safe
-    p_d = n_dot_l + power(n_dot_h, specular_exponent)
-    return ((1.0 - w_d) + w_d * p_d).astype(np.float32)
 
 
 def as_float32(a: np.ndarray, *, signed: bool = True) -> np.ndarray:
@@ -261,8 +177,9 @@ def slice_shading(
 ) -> np.ndarray:
     """Eq. (10)'s shading factor on one window of a slice, from stored scaled gradients.
 
-    The same function as :func:`shading_factor` with :func:`direct_weight`, rearranged for
-    in-place ufuncs on a window: ``w = min(|g| c, 1)``, ``S = 1 + w (|n·ω'| + |n·h|^n − 1)``.
+    Li et al. 2008, eqs. (8) and (10) with the weight ``w_D`` (:func:`ivrom.equations.shading`),
+    the NumPy engine's one implementation, rearranged for in-place ufuncs on a window:
+    ``w = min(|g| c, 1)``, ``S = 1 + w (|n·ω'| + |n·h|^n − 1)``.
 
     Parameters
     ----------
@@ -530,7 +447,7 @@ def build_layout(
     the classified coarse voxels, not classified from interpolated values.
     """
     dtype = STORAGE[storage]
-    world_axes = (axis, *[w for w in (2, 1, 0) if w != axis])
+    world_axes = slice_axes(axis)
     perm = tuple(2 - w for w in world_axes)
     va = np.transpose(v, perm)
     nk, nj, ni = va.shape

@@ -134,16 +134,17 @@ def shadow_factor(tau_v: np.ndarray, rho: float, from_behind: bool) -> np.ndarra
         ``τ_l / τ_v``, the light's path length over the view's through the slab.
     """
     if not from_behind:
-        return -np.expm1(-(1.0 + rho) * tau_v) / np.float32(1.0 + rho)
-    gap = 1.0 - rho
-    if abs(gap) < 1e-6:
+        return -np.expm1(-np.float32(1.0 + rho) * tau_v) / np.float32(1.0 + rho)
+    gap = abs(1.0 - rho)
+    if gap < 1e-6:
         return tau_v * np.exp(-tau_v)
-    # e^{−ρτ} − e^{−τ} = e^{−ρτ} (1 − e^{−(1 − ρ)τ}): no cancellation for small τ.
-    return np.exp(-rho * tau_v) * (-np.expm1(-gap * tau_v)) / np.float32(gap)
+    # (e^{−ρτ} − e^{−τ}) / (1 − ρ) = e^{−min(ρ,1)τ} (1 − e^{−|1 − ρ|τ}) / |1 − ρ|: no
+    # cancellation for small τ, and no 0 · ∞ for large τ on either side of ρ = 1.
+    return np.exp(-min(rho, 1.0) * tau_v) * (-np.expm1(-gap * tau_v)) / np.float32(gap)
 
 
 class SliceSource(Protocol):
-    """Where the compositor gets a slab's voxels (implemented in :mod:`ivrom.render`).
+    """Where the compositor gets a slab's voxels (implemented in :mod:`ivrom.engine`).
 
     Windows are given in padded slice coordinates (one pad voxel on every side).
     """
@@ -388,12 +389,8 @@ def _emit(vals, win, st: _Slab, out, model: SlabModel, light) -> None:
             weight, scale = np.expm1(neg_tau), -1.0
         elif light is not None:
             i_pre = light.direct(st.rel, origin, size)
-            if model.shadow == "exact" and not behind:
-                weight = np.multiply(neg_tau, np.float32(1.0 + model.rho))
-                np.expm1(weight, out=weight)
-                scale = -1.0 / (1.0 + model.rho)
-            elif model.shadow == "exact":
-                weight = shadow_factor(-neg_tau, model.rho, True)
+            if model.shadow == "exact":
+                weight = shadow_factor(-neg_tau, model.rho, behind).astype(np.float32)
                 scale = 1.0
             else:
                 # Li et al. 2008, eq. (16) as printed: the slab lit by the light before it.

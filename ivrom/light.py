@@ -20,6 +20,8 @@ from ivrom.classification import as_storage
 from ivrom.frames import VolumeGeometry
 from ivrom.shearwarp import (
     ImagePlane,
+    box_union,
+    bracket,
     factorize,
     read_bilinear,
     resample_slice,
@@ -31,7 +33,6 @@ __all__ = [
     "MAX_DEPTH",
     "LightPropagator",
     "LightVolume",
-    "bracket_linear",
     "depth_window",
     "in_slab_emission",
     "light_volume",
@@ -243,8 +244,8 @@ def light_volume(
     depth_out = np.empty((nk, nj, ni), dtype=dtype)
     ind = np.empty((nk, nj, ni), dtype=dtype) if indirect else None
     for q, kq in enumerate(kappa):
-        k0, k1, w = _bracket(kq, nk)
-        box = _union(bounds[k0], bounds[k1]) if w > 0 else bounds[k0]
+        k0, k1, w = bracket(kq, nk)
+        box = box_union(bounds[k0], bounds[k1]) if w > 0 else bounds[k0]
         c = plane.c(kq)
         if box[0] < 0:
             prop.begin(None, (0, 0))
@@ -269,33 +270,6 @@ def light_volume(
     )
 
 
-def _bracket(kappa: float, nk: int) -> tuple[int, int, float]:
-    """Voxel slices around ``κ`` and the linear weight of the upper one (clamped at the ends, as
-    Mitsuba's grid lookups are)."""
-    k0 = int(np.clip(np.floor(kappa), 0, nk - 1))
-    k1 = min(k0 + 1, nk - 1)
-    w = float(np.clip(kappa - k0, 0.0, 1.0)) if k1 > k0 else 0.0
-    return k0, k1, w
-
-
-def _union(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    if a[0] < 0:
-        return b
-    if b[0] < 0:
-        return a
-    return np.array([min(a[0], b[0]), max(a[1], b[1]), min(a[2], b[2]), max(a[3], b[3])])
-
-
-def bracket_linear(kappa: float, nk: int) -> tuple[int, int, float]:
-    """Two neighbouring voxel slices and the weight of the upper one for linear interpolation at
-    ``κ``, extrapolating beyond the outermost slices (weight below 0 or above 1) instead of
-    clamping: for an optical depth, which is linear across the box's faces' half voxels."""
-    if nk < 2:
-        return 0, 0, 0.0
-    k0 = int(np.clip(np.floor(kappa), 0, nk - 2))
-    return k0, k0 + 1, float(kappa - k0)
-
-
 def depth_window(
     depth: np.ndarray,
     a: tuple[int, int],
@@ -312,7 +286,7 @@ def depth_window(
         Optical depth to the light, padded by linear extrapolation (float32 or float16).
     a : (int, int)
         The two layout slices around the position, and ``w`` the weight of the second
-        (:func:`bracket_linear`; may lie outside [0, 1]).
+        (:func:`ivrom.shearwarp.bracket_linear`; may lie outside [0, 1]).
     c : (float, float)
         Pixel ``(b, x)`` sees slice position ``(b + c_j, x + c_i)`` there.
 

@@ -12,61 +12,36 @@
 Every model scales its emission by ``L_g = E p(θ)`` (docs/design.md §2), so radiances are physical
 and comparable with Mitsuba's.
 
-Two engines composite the slabs (``ivrom.engine``): ``fused`` (:mod:`ivrom.fused`, compiled
-loops that classify from the scalar values as they go) and ``numpy`` (:mod:`ivrom.compositing`
-over the classified layouts of :mod:`ivrom.classification`); they give the same image to
-float32 rounding. Everything around them (factorization, light modes, warp) is shared.
+``render`` runs one pipeline for every engine: factorize the view, prepare the light (the
+interleaved buffer or a light volume), set the view's terms, composite the slabs, warp. The
+engine (:mod:`ivrom.engine`: ``fused`` or ``numpy``, ``ivrom.engine``) supplies the per-axis
+volume, the light buffer, the light volume's sweep and the composite; the two give the same
+image to float32 rounding.
 """
 
 from __future__ import annotations
 
 import sys
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from ivrom.classification import (
     STORAGE,
-    AxisLayout,
-    Classified,
-    TransferTable,
-    add_gradients,
     as_float32,
     as_storage,
-    build_layout,
-    classify,
-    coarsen_layout,
-    slice_shading,
-    transfer_table,
 )
-from ivrom.compositing import SlabModel, ViewTerms, composite, resolve_threads
+from ivrom.compositing import SlabModel, ViewTerms, resolve_threads
+from ivrom.engine import Engine, engine_for
 from ivrom.errors import InputError
 from ivrom.frames import VolumeGeometry
-from ivrom.fused import (
-    AxisVolume,
-    _Buffers,
-    axis_volume,
-    composite_fused,
-    gradient_peak,
-    light_volume_fused,
-    pad_layout,
-)
-from ivrom.light import (
-    LightPropagator,
-    LightVolume,
-    _bracket,
-    _union,
-    bracket_linear,
-    depth_window,
-    light_volume,
-)
+from ivrom.fused import pad_layout
 from ivrom.phase import cos_scattering_angle, phase_value
-from ivrom.presets import resolve_transfer
-from ivrom.refinement import block_mean, refine_field
-from ivrom.scene import Scene, Transfer
-from ivrom.shearwarp import ImagePlane, factorize, sample_positions, warp
-from ivrom.volume import load_volume, volume_spacing
+from ivrom.preparation import Prepared, prepare, prepare_refined
+from ivrom.refinement import block_mean
+from ivrom.scene import Scene
+from ivrom.shearwarp import ImagePlane, factorize, sample_positions, slice_axes, warp
 
 __all__ = [
     "MODELS",
@@ -106,105 +81,6 @@ class FastPaths:
     reuse_light_volume: bool = True
 
 
-@dataclass
-class Prepared:
-    """Per-volume work shared by every view: classified layouts per principal axis and light
-    volumes.
-
-    Attributes
-    ----------
-    v : ndarray, shape (nz, ny, nx)
-        Scalar values.
-    transfer : Transfer
-        The classification they were prepared for.
-    layouts : dict
-        :class:`~ivrom.classification.AxisLayout` by ``(axis, storage, m)``: σ_t, albedo and
-        (on first use) gradients, laid out for views along that principal axis.
-    light_volumes : dict
-        Light volumes by light direction and settings: they do not depend on the view.
-    volumes : dict
-        :class:`~ivrom.fused.AxisVolume` by axis: the fused engine's per-axis layout.
-    seconds : float
-        Wall time spent preparing so far.
-    classified : Classified, optional
-        σ_t and albedo per voxel, given instead of the transfer function (a refined level).
-    """
-
-    v: np.ndarray
-    transfer: Transfer
-    geometry: VolumeGeometry
-    spacing: tuple[float, float, float]
-    classified: Classified | None = None
-    layouts: dict = field(default_factory=dict)
-    light_volumes: dict = field(default_factory=dict)
-    volumes: dict = field(default_factory=dict)
-    seconds: float = 0.0
-    _v_range: tuple[float, float] | None = None
-    _table: TransferTable | None = None
-    _grad_peak: float | None = None
-
-    @property
-    def table(self) -> TransferTable:
-        """The transfer function as per-bin linear pieces (built once)."""
-        if self._table is None:
-            self._table = transfer_table(self.transfer)
-        return self._table
-
-    def axis_volume(self, axis: int, *, gradients: bool = False) -> AxisVolume:
-        """The fused engine's layout for views along world ``axis`` (built once); with
-        ``gradients``, also the volume's ``max |∇v|`` that scales ``w_D``."""
-        t0 = time.perf_counter()
-        out = self.volumes.get(axis)
-        if out is None:
-            out = self.volumes[axis] = axis_volume(self.v, self.table, self.spacing, axis)
-        if gradients and self._grad_peak is None:
-            self._grad_peak = gradient_peak(self.v, self.spacing)
-        self.seconds += time.perf_counter() - t0
-        return out
-
-    @property
-    def grad_peak(self) -> float:
-        """``max |∇v|`` (value units per world unit)."""
-        if self._grad_peak is None:
-            self._grad_peak = gradient_peak(self.v, self.spacing)
-        return self._grad_peak
-
-    def layout(
-        self,
-        axis: int,
-        storage: str = "float32",
-        m: int = 1,
-        *,
-        gradients: bool = False,
-        threads: int = 0,
-    ) -> AxisLayout:
-        """The layout for views along world ``axis`` (built once, gradients on demand)."""
-        t0 = time.perf_counter()
-        workers = resolve_threads(threads)
-        base = self.layouts.get((axis, storage, 1))
-        if base is None:
-            base = build_layout(
-                self.v, self.transfer, self.spacing, axis, storage, workers, self.classified
-            )
-            self.layouts[(axis, storage, 1)] = base
-        if gradients and base.grad is None:
-            add_gradients(base, workers)
-        out = base
-        if m != 1:
-            out = self.layouts.get((axis, storage, m))
-            if out is None or (gradients and out.grad is None):
-                out = coarsen_layout(base, m)
-                self.layouts[(axis, storage, m)] = out
-        self.seconds += time.perf_counter() - t0
-        return out
-
-    def value_range(self) -> tuple[float, float]:
-        """``(min(v, 0), max v)``: the span that scales ``w_I`` (:func:`indirect_weight`)."""
-        if self._v_range is None:
-            self._v_range = (min(float(self.v.min()), 0.0), float(self.v.max()))
-        return self._v_range
-
-
 @dataclass(frozen=True)
 class Rendering:
     """One IVROM image and its parts.
@@ -229,59 +105,6 @@ class Rendering:
     light_mode: str
     preprocess_s: float
     render_s: float
-
-
-_PREPARED: dict[tuple, Prepared] = {}
-
-
-def prepare(scene: Scene) -> Prepared:
-    """The scene's volume, ready for views (cached by volume and transfer function).
-
-    Li et al. 2008, §4 (1)–(2): the transfer function becomes per-voxel tables before any view.
-    Layouts are classified per principal axis on first use (:meth:`Prepared.layout`), so a
-    volume seen along one axis is classified once, in the layout its slices are read in.
-    """
-    t0 = time.perf_counter()
-    v = load_volume(scene)
-    spacing = volume_spacing(scene)
-    transfer = resolve_transfer(scene, v)
-    key = (id(v), transfer, spacing)
-    hit = _PREPARED.get(key)
-    if hit is not None and hit.v is v:
-        return hit
-    geometry = scene.geometry(v.shape)
-    prepared = Prepared(v=v, transfer=transfer, geometry=geometry, spacing=spacing)
-    prepared.seconds = time.perf_counter() - t0
-    if len(_PREPARED) > 4:
-        _PREPARED.clear()
-    _PREPARED[key] = prepared
-    return prepared
-
-
-def prepare_refined(scene: Scene, m: int) -> Prepared:
-    """:func:`prepare` at refinement level ``m`` (:mod:`ivrom.refinement`): the voxels ``m×``
-    finer per axis, σ_t and albedo interpolated from the classified coarse voxels (cached)."""
-    coarse = prepare(scene)
-    key = ("refined", id(coarse.v), coarse.transfer, coarse.spacing, m)
-    hit = _PREPARED.get(key)
-    if hit is not None:
-        return hit
-    t0 = time.perf_counter()
-    cls = classify(coarse.v, coarse.transfer)
-    fine = Classified(
-        sigma_t=refine_field(cls.sigma_t, m),
-        albedo=refine_field(cls.albedo, m),
-        sigma_i=np.empty(0, np.float32),
-    )
-    v = refine_field(coarse.v, m)
-    spacing = tuple(s / m for s in coarse.spacing)
-    geometry = VolumeGeometry(shape_zyx=v.shape, spacing_zyx=spacing)
-    prepared = Prepared(
-        v=v, transfer=coarse.transfer, geometry=geometry, spacing=spacing, classified=fine
-    )
-    prepared.seconds = coarse.seconds + time.perf_counter() - t0
-    _PREPARED[key] = prepared
-    return prepared
 
 
 def _render_refined(scene: Scene, model: str, fast: FastPaths | None, progress) -> Rendering:
@@ -368,73 +191,41 @@ def render(
     settings = scene.ivrom
     geometry = prepared.geometry
     view = scene.view(geometry)
-    d_v, d_l = view.d_v, scene.light_direction
-
+    d_v = view.d_v
+    engine = engine_for(scene)
     lit, shaded, want_indirect, want_direct, light_mode = _needs(scene, model, fast, geometry)
     fac = factorize(geometry, d_v)
-    m = round(1.0 / settings.intermediate_scale)
-    if _fused(scene):
-        inter, plane = _render_fused(
-            scene,
-            prepared,
-            fac,
-            fast,
-            progress,
-            lit,
-            shaded,
-            want_indirect,
-            want_direct,
-            light_mode,
-        )
-        return _finish(
-            scene, model, prepared, inter, plane, fac, view, 1, light_mode, t0, pre_before
-        )
-    layout = prepared.layout(
-        fac.axis, settings.storage, m, gradients=shaded, threads=settings.threads
-    )
-    nk, nj, ni = layout.shape
+    vol = engine.volume(prepared, fac.axis, shaded)
+    nk, nj, ni = vol.shape
     kappa, h = sample_positions(nk, settings.sample_spacing)
-
     light = light_plane = lv_layout = None
     from_behind = False
     if light_mode == "volume":
-        lv_layout = _light_layout(prepared, scene, fac.axis, m, fast, lit, want_indirect)
+        lv_layout = _light_layout(prepared, scene, engine, fac.axis, fast, want_indirect)
     elif light_mode == "interleaved":
-        light_plane, ds_l, from_behind = _light_plane(geometry, fac, d_l, (nj, ni), kappa, h, m)
-        light = LightPropagator(
-            light_plane,
-            ds_l,
-            scene.transfer.sigma_i_ratio,
-            indirect=want_indirect,
-            indirect_post=settings.indirect_post,
+        light_plane, ds_l, from_behind = _light_plane(
+            geometry, fac, scene, (nj, ni), kappa, h, engine.m
         )
-
-    peak = layout.grad_peak
-    terms = _view_terms(
-        scene,
-        prepared,
-        fac,
-        fast,
-        lit,
-        shaded,
-        want_indirect,
-        want_direct,
-        lv_layout,
-        d_v,
-        layout.grad_scale / peak if peak > 0 else 0.0,
-    )
-    source = _Source(layout, terms)
+        light = engine.light_buffer(
+            light_plane, ds_l, scene.transfer.sigma_i_ratio, want_indirect, settings.indirect_post
+        )
+    grad_factor = engine.grad_factor(prepared, vol) if shaded and want_direct else 0.0
+    terms = _view_terms(scene, prepared, fac, fast, model, lv_layout, d_v, grad_factor)
+    m = engine.m
     plane = ImagePlane.covering((fac.shear[0] / m, fac.shear[1] / m), nj, ni, kappa)
     slab = _slab_model(scene, fac, d_v, h, lit, light_mode, from_behind)
-    inter = composite(
-        source,
+    if progress is None:
+        progress = sys.stderr.isatty() and kappa.size * plane.size[0] * plane.size[1] > 4e7
+    inter = engine.composite(
+        prepared,
+        vol,
+        terms,
         kappa,
         plane,
         slab,
         light,
         light_plane,
         threads=resolve_threads(settings.threads),
-        direct=want_direct,
         progress=progress,
     )
     return _finish(scene, model, prepared, inter, plane, fac, view, m, light_mode, t0, pre_before)
@@ -461,9 +252,10 @@ def _finish(scene, model, prepared, inter, plane, fac, view, m, light_mode, t0, 
     )
 
 
-def _light_plane(geometry, fac, d_l, size, kappa, h, m):
+def _light_plane(geometry, fac, scene, size, kappa, h, m):
     """The interleaved light buffer's plane in the view's slice frame, the light's path length
     through one slab and whether it enters the slabs from the back."""
+    d_l = scene.light_direction
     l_vox = fac.direction_in(geometry, d_l)
     shear_l = (float(l_vox[1] / l_vox[2]) / m, float(l_vox[0] / l_vox[2]) / m)
     plane = ImagePlane.covering(shear_l, size[0], size[1], kappa)
@@ -493,12 +285,11 @@ def _slab_model(scene, fac, d_v, h, lit, light_mode, from_behind) -> SlabModel:
     )
 
 
-def _view_terms(
-    scene, prepared, fac, fast, lit, shaded, want_indirect, want_direct, light, d_v, grad_factor
-) -> ViewTerms:
+def _view_terms(scene, prepared, fac, fast, model, light, d_v, grad_factor) -> ViewTerms:
     """The view's :class:`~ivrom.compositing.ViewTerms`; ``grad_factor`` turns the engine's
     gradient into ``|∇v| / max|∇v|`` (eq. 10's ``w_D`` before ``w_direct``)."""
     settings = scene.ivrom
+    lit, shaded, want_indirect, want_direct, _ = _needs(scene, model, fast, prepared.geometry)
     shading = None
     if shaded and want_direct:
         c = settings.w_direct * grad_factor
@@ -512,63 +303,6 @@ def _view_terms(
         lit=lit,
         empty_space=fast.empty_space,
     )
-
-
-def _fused(scene: Scene) -> bool:
-    """Whether the fused engine renders this scene (it composites at full resolution only)."""
-    return scene.ivrom.engine == "fused" and scene.ivrom.intermediate_scale == 1.0
-
-
-def _render_fused(
-    scene, prepared, fac, fast, progress, lit, shaded, want_indirect, want_direct, light_mode
-):
-    """The fused engine's intermediate image (:func:`ivrom.fused.composite_fused`)."""
-    settings = scene.ivrom
-    geometry = prepared.geometry
-    d_v, d_l = scene.view_direction, scene.light_direction
-    vol = prepared.axis_volume(fac.axis, gradients=shaded)
-    nk, nj, ni = vol.shape
-    kappa, h = sample_positions(nk, settings.sample_spacing)
-    buffers = light_plane = lv_layout = None
-    from_behind = False
-    if light_mode == "volume":
-        lv_layout = _light_layout(prepared, scene, fac.axis, 1, fast, lit, want_indirect)
-    elif light_mode == "interleaved":
-        light_plane, ds_l, from_behind = _light_plane(geometry, fac, d_l, (nj, ni), kappa, h, 1)
-        buffers = _Buffers(
-            light_plane, ds_l, scene.transfer.sigma_i_ratio, want_indirect, settings.indirect_post
-        )
-    peak = prepared.grad_peak if shaded and want_direct else 0.0
-    slabs = _view_terms(
-        scene,
-        prepared,
-        fac,
-        fast,
-        lit,
-        shaded,
-        want_indirect,
-        want_direct,
-        lv_layout,
-        d_v,
-        1.0 / peak if peak > 0 else 0.0,
-    )
-    plane = ImagePlane.covering(fac.shear, nj, ni, kappa)
-    slab = _slab_model(scene, fac, d_v, h, lit, light_mode, from_behind)
-    if progress is None:
-        progress = sys.stderr.isatty() and kappa.size * plane.size[0] * plane.size[1] > 4e7
-    inter = composite_fused(
-        vol,
-        prepared.table,
-        slabs,
-        kappa,
-        plane,
-        slab,
-        buffers,
-        light_plane,
-        threads=resolve_threads(settings.threads),
-        progress=progress,
-    )
-    return inter, plane
 
 
 def _needs(scene: Scene, model: str, fast: FastPaths, geometry: VolumeGeometry) -> tuple:
@@ -597,153 +331,33 @@ def prepare_view(
     :func:`render` would otherwise do on the view's first frame; shared by later views."""
     fast = fast or FastPaths()
     prepared = prepared or prepare(scene)
-    settings = scene.ivrom
     geometry = prepared.geometry
-    lit, shaded, want_indirect, _, light_mode = _needs(scene, model, fast, geometry)
+    _, shaded, want_indirect, _, light_mode = _needs(scene, model, fast, geometry)
     axis = factorize(geometry, scene.view_direction).axis
-    m = round(1.0 / settings.intermediate_scale)
-    if _fused(scene):
-        prepared.axis_volume(axis, gradients=shaded)
-    else:
-        prepared.layout(axis, settings.storage, m, gradients=shaded, threads=settings.threads)
+    engine = engine_for(scene)
+    engine.volume(prepared, axis, shaded)
     if light_mode == "volume":
-        _light_layout(prepared, scene, axis, m, fast, lit, want_indirect)
+        _light_layout(prepared, scene, engine, axis, fast, want_indirect)
     return prepared
 
 
-class _Source:
-    """The view's slabs, read from an :class:`AxisLayout` (see
-    :class:`ivrom.compositing.SliceSource`): per-voxel colours are made on each window just
-    before it is resampled, so view-dependent shading costs only the pixels composited."""
+def _light_volume(prepared: Prepared, scene: Scene, engine: Engine, indirect: bool, reuse: bool):
+    """The light volume for this light and these settings, swept once and reused across views.
 
-    def __init__(
-        self,
-        layout: AxisLayout,
-        terms: ViewTerms,
-    ):
-        self.L = layout
-        self.terms = terms
-        nk, nj, ni = layout.shape
-        self.nk = nk
-        self._full = np.array([0, nj - 1, 0, ni - 1])
-
-    def _index(self, k: int) -> int:
-        return self.L.shape[0] - 1 - k if self.terms.flip else k
-
-    def slab(self, kappa: float):
-        k0, k1, w = _bracket(kappa, self.nk)
-        a0, a1 = self._index(k0), self._index(k1)
-        if not self.terms.empty_space:
-            return a0, a1, w, self._full, None
-        bounds = self.L.bounds
-        box = _union(bounds[a0], bounds[a1]) if w > 0 else bounds[a0]
-        if box[0] < 0:
-            return None
-        rc = self.L.row_cols[a0]
-        if w > 0:
-            rc1 = self.L.row_cols[a1]
-            lo = np.where(rc[:, 0] < 0, rc1[:, 0], rc[:, 0])
-            lo = np.where(rc1[:, 0] < 0, lo, np.minimum(lo, rc1[:, 0]))
-            hi = np.maximum(rc[:, 1], rc1[:, 1])
-            rc = np.stack([lo, hi], axis=1)
-        return a0, a1, w, box, rc
-
-    def sigma(self, k: int, rows: slice, cols: slice) -> np.ndarray:
-        return as_float32(self.L.sigma[k, rows, cols], signed=False)
-
-    def channels(self, k: int, rows: slice, cols: slice) -> dict[str, np.ndarray]:
-        L = self.L
-        out = {
-            "sigma": as_float32(L.sigma[k, rows, cols], signed=False),
-            "albedo": as_float32(L.albedo[k, :, rows, cols], signed=False),
-        }
-        if self.terms.direct and self.terms.shading is not None:
-            c, to_light, to_viewer, n = self.terms.shading
-            out["shade"] = slice_shading(L.grad[k, :, rows, cols], c, to_light, to_viewer, n)
-        if self.terms.indirect is not None:
-            lo, scale = self.terms.indirect
-            w = np.subtract(_clamped(L.v[k], rows, cols), np.float32(lo), dtype=np.float32)
-            w *= np.float32(scale)
-            np.clip(w, 0.0, 1.0, out=w)
-            out["w_i"] = w
-        if self.terms.light is not None:
-            if self.terms.indirect is not None:
-                li = self.terms.light["indirect"][k, rows, cols]
-                out["light_indirect"] = as_float32(li, signed=False)
-        return out
-
-    def has_light_depth(self) -> bool:
-        return self.terms.light is not None and self.terms.lit and "depth" in self.terms.light
-
-    def light_depth(self, kappa: float, c: tuple[float, float], win) -> np.ndarray:
-        k0, k1, w = bracket_linear(kappa, self.nk)
-        slices = (self._index(k0), self._index(k1))
-        return depth_window(self.terms.light["depth"], slices, w, c, win)
-
-
-def _clamped(a: np.ndarray, rows: slice, cols: slice) -> np.ndarray:
-    """Window of an unpadded (nj, ni) slice in padded coordinates, edge voxels repeated into
-    the pad (as the layout's colours are)."""
-    nj, ni = a.shape
-    if rows.start >= 1 and rows.stop <= nj + 1 and cols.start >= 1 and cols.stop <= ni + 1:
-        return a[rows.start - 1 : rows.stop - 1, cols.start - 1 : cols.stop - 1]
-    r = np.clip(np.arange(rows.start - 1, rows.stop - 1), 0, nj - 1)
-    c = np.clip(np.arange(cols.start - 1, cols.stop - 1), 0, ni - 1)
-    return a[np.ix_(r, c)]
-
-
-def _light_volume(
-    prepared: Prepared, scene: Scene, *, lit: bool, indirect: bool, reuse: bool
-) -> LightVolume:
-    """The light volume for this light and these settings, swept once and reused across views."""
-    s = scene.ivrom
-    key = _light_key(scene, indirect)
-    # The sweep stores the light at the voxel centres whatever ivrom.shadow says: the view
-    # applies the shadow reading when it reads the volume at each slab's faces.
+    The sweep stores the light at the voxel centres whatever ``ivrom.shadow`` says: the view
+    applies the shadow reading when it reads the volume at each slab's faces."""
+    key = _light_key(scene, engine, indirect)
     lv = prepared.light_volumes.get(key) if reuse else None
-    if lv is None and _fused(scene):
-        fac_l = factorize(prepared.geometry, scene.light_direction)
-        vol = prepared.axis_volume(fac_l.axis)
-        t0 = time.perf_counter()
-        lv = light_volume_fused(
-            vol,
-            prepared.table,
-            prepared.geometry,
-            scene.light_direction,
-            sigma_i_ratio=scene.transfer.sigma_i_ratio,
-            sample_spacing=s.sample_spacing,
-            shadow="exact",
-            indirect=indirect,
-            indirect_post=s.indirect_post,
-            dtype=STORAGE[s.storage],
-            threads=resolve_threads(s.threads),
-        )
-        prepared.seconds += time.perf_counter() - t0
-        if reuse:
-            prepared.light_volumes[key] = lv
     if lv is None:
-        fac_l = factorize(prepared.geometry, scene.light_direction)
-        layout = prepared.layout(fac_l.axis, s.storage)
         t0 = time.perf_counter()
-        lv = light_volume(
-            None,
-            prepared.geometry,
-            scene.light_direction,
-            sigma_i_ratio=scene.transfer.sigma_i_ratio,
-            sample_spacing=s.sample_spacing,
-            shadow="exact",
-            indirect=indirect,
-            indirect_post=s.indirect_post,
-            layout=layout,
-            dtype=STORAGE[s.storage],
-        )
+        lv = engine.light_volume(prepared, scene, indirect)
         prepared.seconds += time.perf_counter() - t0
         if reuse:
             prepared.light_volumes[key] = lv
     return lv
 
 
-def _light_key(scene: Scene, indirect: bool) -> tuple:
+def _light_key(scene: Scene, engine: Engine, indirect: bool) -> tuple:
     """What a light volume depends on: the light and the settings of its sweep."""
     s = scene.ivrom
     return (
@@ -753,12 +367,12 @@ def _light_key(scene: Scene, indirect: bool) -> tuple:
         s.indirect_post,
         indirect,
         s.storage,
-        _fused(scene),
+        engine.name,
     )
 
 
 def _light_layout(
-    prepared: Prepared, scene: Scene, axis: int, m: int, fast: FastPaths, lit: bool, indirect
+    prepared: Prepared, scene: Scene, engine: Engine, axis: int, fast: FastPaths, indirect: bool
 ) -> dict:
     """The light volume's channels laid out like the view's :class:`AxisLayout` (padded, edge
     values repeated into the pad, block means at ``1/m`` resolution).
@@ -766,14 +380,15 @@ def _light_layout(
     Once laid out, the sweep's own arrays are dropped (they are as large as the layout): a view
     along another axis sweeps the light again, which costs about one frame."""
     s = scene.ivrom
-    lkey = _light_key(scene, indirect)
+    m = engine.m
+    lkey = _light_key(scene, engine, indirect)
     key = ("layout", lkey, axis, m)
     hit = prepared.light_volumes.get(key) if fast.reuse_light_volume else None
     if hit is not None:
         return hit
-    lv = _light_volume(prepared, scene, lit=lit, indirect=indirect, reuse=fast.reuse_light_volume)
+    lv = _light_volume(prepared, scene, engine, indirect, fast.reuse_light_volume)
     t0 = time.perf_counter()
-    world_axes = (axis, *[w for w in (2, 1, 0) if w != axis])
+    world_axes = slice_axes(axis)
     dtype = STORAGE[s.storage]
     perm = tuple(2 - w for w in world_axes)
     out = {}

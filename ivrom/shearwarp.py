@@ -24,10 +24,14 @@ __all__ = [
     "Factorization",
     "ImagePlane",
     "bilinear",
+    "box_union",
+    "bracket",
+    "bracket_linear",
     "factorize",
     "read_bilinear",
     "resample_slice",
     "sample_positions",
+    "slice_axes",
     "slice_bounds",
     "warp",
 ]
@@ -118,12 +122,47 @@ def factorize(
     vox = d_xyz / geometry.spacing_xyz
     if axis is None:
         axis = int(np.argmax(np.abs(vox)))
-    world_axes = (axis, *[w for w in (2, 1, 0) if w != axis])
+    world_axes = slice_axes(axis)
     flip = bool(vox[axis] < 0)
     shape = tuple(geometry.shape_zyx[2 - w] for w in world_axes)
     d = _direction_in(world_axes, flip, geometry, d_xyz)
     ds = geometry.spacing_xyz[axis] / abs(d_xyz[axis]) if d_xyz[axis] != 0 else np.inf
     return Factorization(axis, world_axes, flip, shape, d, float(ds))
+
+
+def slice_axes(axis: int) -> tuple[int, int, int]:
+    """World axes of the slice frame's ``(k, j, i)`` for principal world axis ``axis``: ``k``
+    along it, ``j`` and ``i`` the other two in ``[z, y, x]`` array order, so that rows along ``i``
+    stay the most contiguous axis of the volume left."""
+    return (axis, *[w for w in (2, 1, 0) if w != axis])
+
+
+def bracket(kappa: float, nk: int) -> tuple[int, int, float]:
+    """Voxel slices around ``κ`` and the linear weight of the upper one (clamped at the ends, as
+    Mitsuba's grid lookups are)."""
+    k0 = int(np.clip(np.floor(kappa), 0, nk - 1))
+    k1 = min(k0 + 1, nk - 1)
+    w = float(np.clip(kappa - k0, 0.0, 1.0)) if k1 > k0 else 0.0
+    return k0, k1, w
+
+
+def box_union(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The box ``(r0, r1, c0, c1)`` covering two slices' non-zero boxes (−1: empty)."""
+    if a[0] < 0:
+        return b
+    if b[0] < 0:
+        return a
+    return np.array([min(a[0], b[0]), max(a[1], b[1]), min(a[2], b[2]), max(a[3], b[3])])
+
+
+def bracket_linear(kappa: float, nk: int) -> tuple[int, int, float]:
+    """Two neighbouring voxel slices and the weight of the upper one for linear interpolation at
+    ``κ``, extrapolating beyond the outermost slices (weight below 0 or above 1) instead of
+    clamping: for an optical depth, which is linear across the box's faces' half voxels."""
+    if nk < 2:
+        return 0, 0, 0.0
+    k0 = int(np.clip(np.floor(kappa), 0, nk - 2))
+    return k0, k0 + 1, float(kappa - k0)
 
 
 def sample_positions(nk: int, sample_spacing: float) -> tuple[np.ndarray, float]:

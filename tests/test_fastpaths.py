@@ -17,12 +17,9 @@ from ivrom.classification import (
     add_gradients,
     build_layout,
     classify,
-    direct_weight,
     evaluate_transfer,
     gradient,
     power,
-    shading_factor,
-    slice_shading,
     transfer_table,
 )
 from ivrom.errors import InputError
@@ -230,27 +227,6 @@ def test_layout_matches_whole_volume_classification(axis):
     # The pad: σ_t zero, colours repeated from the edge.
     assert not lay.sigma[:, 0].any() and not lay.sigma[:, :, -1].any()
     np.testing.assert_array_equal(lay.albedo[:, :, 0, 1:-1], lay.albedo[:, :, 1, 1:-1])
-
-
-def test_slice_shading_matches_the_volume_formula():
-    rng = np.random.default_rng(1)
-    grad = rng.normal(size=(5, 6, 3)).astype(np.float32)
-    grad[0, 0] = 0.0  # a vanishing gradient: factor 1
-    norm = np.linalg.norm(grad, axis=-1)
-    to_light = np.array([0.3, -0.5, 0.81])
-    to_light /= np.linalg.norm(to_light)
-    to_viewer = np.array([0.0, 0.0, 1.0])
-    for factor in (0.0, 0.6, 1.0, 3.0):
-        for n in (0.0, 1.0, 20.0, 7.5):
-            w = direct_weight(norm, factor)
-            ref = shading_factor(grad, w, to_light, to_viewer, n)
-            scale = 4.0
-            c = factor * scale / norm.max()
-            got = slice_shading(np.moveaxis(grad / scale, -1, 0), c, to_light, to_viewer, n)
-            np.testing.assert_allclose(got, ref, rtol=2e-6, atol=2e-6)
-    assert slice_shading(np.zeros((3, 2, 2), np.float32), 1.0, to_light, to_viewer, 20) == (
-        pytest.approx(1.0)
-    )
 
 
 def test_power_by_squaring_matches_np_power():

@@ -17,15 +17,8 @@ from conftest import blobs
 
 from ivrom import load_scene, prepare, render
 from ivrom.classification import transfer_table
-from ivrom.fused import (
-    _exp,
-    _expm1,
-    _f16_bits,
-    _table_args,
-    _transfer,
-    axis_volume,
-    gradient_peak,
-)
+from ivrom.fused import axis_volume, gradient_peak
+from ivrom.fused.fastmath import exp, expm1, f16_bits
 from ivrom.render import FastPaths
 from ivrom.scene import Transfer
 
@@ -118,8 +111,8 @@ def test_exp_and_expm1_are_accurate():
     @njit
     def both(x, e, m):
         for i in range(x.size):
-            e[i] = _exp(x[i])
-            m[i] = _expm1(x[i])
+            e[i] = exp(x[i])
+            m[i] = expm1(x[i])
 
     rng = np.random.default_rng(0)
     x = np.concatenate(
@@ -140,58 +133,13 @@ def test_exp_and_expm1_are_accurate():
     assert m[~nz].tolist() == [0.0]
 
 
-@pytest.mark.parametrize(
-    "values",
-    [
-        [0.0, 0.3, 1.0],
-        [0, 400, 819, 1000, 1228, 2000, 4095],
-        [-1000.0, -0.5, 0.123456, 0.1234567, 3.3, 1000.0],
-        [0.0, 0.25, 0.5, 1.0],
-    ],
-)
-def test_transfer_lookup_is_piecewise_linear(values):
-    from numba import njit
-
-    @njit
-    def lookup(v, tab, base, slope, kink, xp, fp, out):
-        bends = tab[4] != 0
-        for i in range(v.size):
-            s, r, g, b = _transfer(v[i], tab, base, slope, kink, xp, fp, bends)
-            out[i, 0], out[i, 1], out[i, 2], out[i, 3] = s, r, g, b
-
-    rng = np.random.default_rng(1)
-    n = len(values)
-    t = Transfer(
-        values=tuple(float(x) for x in values),
-        sigma_t=tuple(float(x) for x in rng.random(n)),
-        albedo=tuple(tuple(float(y) for y in rng.random(3)) for _ in range(n)),
-        sigma_i_ratio=0.5,
-    )
-    lo, hi = values[0], values[-1]
-    v = np.concatenate([rng.uniform(lo - 1, hi + 1, 20_000), np.asarray(values, float)]).astype(
-        np.float32
-    )
-    out = np.empty((v.size, 4), np.float32)
-    lookup(v, *_table_args(transfer_table(t)), out)
-    pts = np.column_stack([t.sigma_t, np.asarray(t.albedo)])
-    ref = np.stack(
-        [np.interp(v.astype(np.float64), np.asarray(values, float), pts[:, c]) for c in range(4)],
-        -1,
-    )
-    # The lookup runs in float32 on float32 values: the error is the slope times the value's
-    # rounding (|v| · 2^-24) plus a few ulp of the result.
-    slopes = np.abs(np.diff(pts, axis=0) / np.diff(np.asarray(values, float))[:, None]).max()
-    bound = slopes * max(abs(lo), abs(hi)) * 2.0**-22 + 4 * 2.0**-24
-    assert np.abs(out - ref).max() <= bound
-
-
 def test_float16_bits_match_numpy():
     from numba import njit
 
     @njit
     def enc(x, out):
         for i in range(x.size):
-            out[i] = _f16_bits(x[i])
+            out[i] = f16_bits(x[i])
 
     rng = np.random.default_rng(2)
     x = np.concatenate(

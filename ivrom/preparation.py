@@ -1,0 +1,185 @@
+"""Per-volume preparation shared by every view: the volume loaded, the transfer function
+resolved, and (on first use) each engine's per-axis layouts and the light volumes.
+
+Li et al. 2008, §4 (1)–(2): the transfer function becomes per-voxel tables before any view.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ivrom.classification import (
+    AxisLayout,
+    Classified,
+    TransferTable,
+    add_gradients,
+    build_layout,
+    classify,
+    coarsen_layout,
+    transfer_table,
+)
+from ivrom.compositing import resolve_threads
+from ivrom.frames import VolumeGeometry
+from ivrom.fused import AxisVolume, axis_volume, gradient_peak
+from ivrom.presets import resolve_transfer
+from ivrom.refinement import refine_field
+from ivrom.scene import Scene, Transfer
+from ivrom.volume import load_volume, volume_spacing
+
+__all__ = ["Prepared", "prepare", "prepare_refined"]
+
+
+@dataclass
+class Prepared:
+    """Per-volume work shared by every view: classified layouts per principal axis and light
+    volumes.
+
+    Attributes
+    ----------
+    v : ndarray, shape (nz, ny, nx)
+        Scalar values.
+    transfer : Transfer
+        The classification they were prepared for.
+    layouts : dict
+        :class:`~ivrom.classification.AxisLayout` by ``(axis, storage, m)``: σ_t, albedo and
+        (on first use) gradients, laid out for views along that principal axis.
+    light_volumes : dict
+        Light volumes by light direction and settings: they do not depend on the view.
+    volumes : dict
+        :class:`~ivrom.fused.AxisVolume` by axis: the fused engine's per-axis layout.
+    seconds : float
+        Wall time spent preparing so far.
+    classified : Classified, optional
+        σ_t and albedo per voxel, given instead of the transfer function (a refined level).
+    """
+
+    v: np.ndarray
+    transfer: Transfer
+    geometry: VolumeGeometry
+    spacing: tuple[float, float, float]
+    classified: Classified | None = None
+    layouts: dict = field(default_factory=dict)
+    light_volumes: dict = field(default_factory=dict)
+    volumes: dict = field(default_factory=dict)
+    seconds: float = 0.0
+    _v_range: tuple[float, float] | None = None
+    _table: TransferTable | None = None
+    _grad_peak: float | None = None
+
+    @property
+    def table(self) -> TransferTable:
+        """The transfer function as per-bin linear pieces (built once)."""
+        if self._table is None:
+            self._table = transfer_table(self.transfer)
+        return self._table
+
+    def axis_volume(self, axis: int, *, gradients: bool = False) -> AxisVolume:
+        """The fused engine's layout for views along world ``axis`` (built once); with
+        ``gradients``, also the volume's ``max |∇v|`` that scales ``w_D``."""
+        t0 = time.perf_counter()
+        out = self.volumes.get(axis)
+        if out is None:
+            out = self.volumes[axis] = axis_volume(self.v, self.table, self.spacing, axis)
+        if gradients and self._grad_peak is None:
+            self._grad_peak = gradient_peak(self.v, self.spacing)
+        self.seconds += time.perf_counter() - t0
+        return out
+
+    @property
+    def grad_peak(self) -> float:
+        """``max |∇v|`` (value units per world unit)."""
+        if self._grad_peak is None:
+            self._grad_peak = gradient_peak(self.v, self.spacing)
+        return self._grad_peak
+
+    def layout(
+        self,
+        axis: int,
+        storage: str = "float32",
+        m: int = 1,
+        *,
+        gradients: bool = False,
+        threads: int = 0,
+    ) -> AxisLayout:
+        """The layout for views along world ``axis`` (built once, gradients on demand)."""
+        t0 = time.perf_counter()
+        workers = resolve_threads(threads)
+        base = self.layouts.get((axis, storage, 1))
+        if base is None:
+            base = build_layout(
+                self.v, self.transfer, self.spacing, axis, storage, workers, self.classified
+            )
+            self.layouts[(axis, storage, 1)] = base
+        if gradients and base.grad is None:
+            add_gradients(base, workers)
+        out = base
+        if m != 1:
+            out = self.layouts.get((axis, storage, m))
+            if out is None or (gradients and out.grad is None):
+                out = coarsen_layout(base, m)
+                self.layouts[(axis, storage, m)] = out
+        self.seconds += time.perf_counter() - t0
+        return out
+
+    def value_range(self) -> tuple[float, float]:
+        """``(min(v, 0), max v)``: the span that scales ``w_I``
+        (:func:`ivrom.equations.indirect_weight`)."""
+        if self._v_range is None:
+            self._v_range = (min(float(self.v.min()), 0.0), float(self.v.max()))
+        return self._v_range
+
+
+_PREPARED: dict[tuple, Prepared] = {}
+
+
+def prepare(scene: Scene) -> Prepared:
+    """The scene's volume, ready for views (cached by volume and transfer function).
+
+    Li et al. 2008, §4 (1)–(2): the transfer function becomes per-voxel tables before any view.
+    Layouts are classified per principal axis on first use (:meth:`Prepared.layout`), so a
+    volume seen along one axis is classified once, in the layout its slices are read in.
+    """
+    t0 = time.perf_counter()
+    v = load_volume(scene)
+    spacing = volume_spacing(scene)
+    transfer = resolve_transfer(scene, v)
+    key = (id(v), transfer, spacing)
+    hit = _PREPARED.get(key)
+    if hit is not None and hit.v is v:
+        return hit
+    geometry = scene.geometry(v.shape)
+    prepared = Prepared(v=v, transfer=transfer, geometry=geometry, spacing=spacing)
+    prepared.seconds = time.perf_counter() - t0
+    if len(_PREPARED) > 4:
+        _PREPARED.clear()
+    _PREPARED[key] = prepared
+    return prepared
+
+
+def prepare_refined(scene: Scene, m: int) -> Prepared:
+    """:func:`prepare` at refinement level ``m`` (:mod:`ivrom.refinement`): the voxels ``m×``
+    finer per axis, σ_t and albedo interpolated from the classified coarse voxels (cached)."""
+    coarse = prepare(scene)
+    key = ("refined", id(coarse.v), coarse.transfer, coarse.spacing, m)
+    hit = _PREPARED.get(key)
+    if hit is not None:
+        return hit
+    t0 = time.perf_counter()
+    cls = classify(coarse.v, coarse.transfer)
+    fine = Classified(
+        sigma_t=refine_field(cls.sigma_t, m),
+        albedo=refine_field(cls.albedo, m),
+        sigma_i=np.empty(0, np.float32),
+    )
+    v = refine_field(coarse.v, m)
+    spacing = tuple(s / m for s in coarse.spacing)
+    geometry = VolumeGeometry(shape_zyx=v.shape, spacing_zyx=spacing)
+    prepared = Prepared(
+        v=v, transfer=coarse.transfer, geometry=geometry, spacing=spacing, classified=fine
+    )
+    prepared.seconds = coarse.seconds + time.perf_counter() - t0
+    _PREPARED[key] = prepared
+    return prepared
