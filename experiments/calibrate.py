@@ -49,6 +49,7 @@ from experiments.metrics import flip_hdr, noise_floor, relmse
 from ivrom import prepare, render
 from ivrom.errors import InputError
 from ivrom.scene import Scene
+from reference.settings import ReferenceSettings
 
 __all__ = [
     "OBJECTIVES",
@@ -245,8 +246,8 @@ class CalibrationSettings:
     objective : str
         ``relmse`` or ``flip`` (HDR-FLIP): the mean over training views of the metric of
         ``ivrom`` against the reference's ``multiple``, over :func:`medium_mask`.
-    spp, passes, seed : int
-        The references' total samples per pixel, passes and seed.
+    reference : ReferenceSettings
+        The references' settings; ``max_depth`` must be −1 (the fit is against every order).
     max_evals : int
         Evaluation cap of each Powell run (one run per ``indirect_post`` value).
     xtol : float
@@ -262,9 +263,7 @@ class CalibrationSettings:
     train_views: tuple[View, ...]
     test_views: tuple[View, ...]
     objective: str = "relmse"
-    spp: int = 1024
-    passes: int = 8
-    seed: int = 0
+    reference: ReferenceSettings = field(default_factory=ReferenceSettings)
     max_evals: int = 200
     xtol: float = 1e-3
     ftol: float = 1e-4
@@ -286,6 +285,10 @@ class CalibrationSettings:
             )
         if self.max_evals < 1:
             raise InputError("calibrate: max_evals must be positive")
+        if self.reference.max_depth != -1:
+            raise InputError(
+                "reference.max_depth: ivrom calibrate fits the unbounded estimator only (use -1)"
+            )
 
 
 @dataclass(frozen=True)
@@ -464,9 +467,9 @@ class CalibrationResult:
             },
             "reference": {
                 "estimator": "multiple",
-                "spp": s.spp,
-                "passes": s.passes,
-                "seed": s.seed,
+                "spp": s.reference.spp,
+                "passes": s.reference.passes,
+                "seed": s.reference.seed,
                 "variant": self.variant,
             },
             **self.extra,
@@ -490,7 +493,8 @@ class CalibrationResult:
             "medium pixels",
             "train views (alpha/beta, deg): " + ", ".join(v.label for v in s.train_views),
             "test views (alpha/beta, deg): " + ", ".join(v.label for v in s.test_views),
-            f"reference: {s.spp} spp, {s.passes} passes, seed {s.seed}, {self.variant}",
+            f"reference: {s.reference.spp} spp, {s.reference.passes} passes, seed "
+            f"{s.reference.seed}, {self.variant}",
             f"held-out relmse {pair(te, 'relmse')}; flip_hdr {pair(te, 'flip_hdr')}",
             f"train relmse {pair(tr, 'relmse')}; flip_hdr {pair(tr, 'flip_hdr')}",
             "held-out blinn-phong (paper -> own fit) relmse "
@@ -549,9 +553,7 @@ def _load_views(
     scene: Scene,
     views: Sequence[View],
     *,
-    spp: int,
-    passes: int,
-    seed: int,
+    settings: ReferenceSettings,
     cache_dir,
     use_cache: bool,
     variant: str | None,
@@ -566,14 +568,12 @@ def _load_views(
         vs = view.apply(scene)
         ref, key = reference_cached(
             vs,
+            settings,
             cache_dir=cache_dir,
             use_cache=use_cache,
             variant=variant,
             threads=threads,
             progress=progress,
-            spp=spp,
-            passes=passes,
-            seed=seed,
         )
         used = str(ref.provenance.get("variant", used))
         target = ref.mean["multiple"]
@@ -620,9 +620,7 @@ def score_views(
     scene: Scene,
     views: Sequence[View],
     *,
-    spp: int = 1024,
-    passes: int = 8,
-    seed: int = 0,
+    settings: ReferenceSettings | None = None,
     model: str = "ivrom",
     cache_dir=None,
     use_cache: bool = True,
@@ -636,8 +634,8 @@ def score_views(
     ----------
     scene : Scene
     views : sequence of View
-    spp, passes, seed : int
-        The references' settings.
+    settings : ReferenceSettings, optional
+        The references' settings; default :meth:`ReferenceSettings.from_scene`.
     model : str
         An IVROM model (:data:`ivrom.render.MODELS`).
     cache_dir, use_cache, variant, threads
@@ -650,9 +648,7 @@ def score_views(
     data, _ = _load_views(
         scene,
         views,
-        spp=spp,
-        passes=passes,
-        seed=seed,
+        settings=settings if settings is not None else ReferenceSettings.from_scene(scene),
         cache_dir=cache_dir,
         use_cache=use_cache,
         variant=variant,
@@ -808,16 +804,10 @@ def calibrate(
     -------
     CalibrationResult
     """
-    from reference.estimators import validate_settings
-
     log = log or (lambda msg: print(f"ivrom calibrate: {msg}", file=sys.stderr, flush=True))
-    # Impossible reference settings fail before any reference is probed or rendered.
-    validate_settings(spp=settings.spp, passes=settings.passes, seed=settings.seed)
     t_start = time.perf_counter()
     kw = dict(
-        spp=settings.spp,
-        passes=settings.passes,
-        seed=settings.seed,
+        settings=settings.reference,
         cache_dir=cache_dir,
         use_cache=use_cache,
         variant=variant,
@@ -865,7 +855,8 @@ def calibrate(
 
     # The written scene carries the reference settings it was fitted against, so that
     # `ivrom compare` on it measures against the same reference by default.
-    used = replace(scene.reference, spp=settings.spp, passes=settings.passes, seed=settings.seed)
+    r = settings.reference
+    used = replace(scene.reference, spp=r.spp, passes=r.passes, seed=r.seed)
     calibrated = _with_values(scene, fitted).replace(reference=used)
     before_scene = _with_values(scene, initial)
     blinn_scene = _with_values(scene, blinn_fitted)

@@ -10,13 +10,12 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from ivrom.atomic import make_output_folder
-from ivrom.cli import add_scene_arguments, check_writable, scene_from_args
+from ivrom.arguments import add_scene_arguments, positive_int, scene_from_args
+from ivrom.atomic import check_writable, make_output_folder
 from ivrom.errors import InputError
 
 __all__ = [
     "add_experiment_commands",
-    "add_reference_flags",
     "metrics_schema",
     "validate_metrics_json",
 ]
@@ -35,40 +34,27 @@ def validate_metrics_json(data: dict[str, Any]) -> None:
     jsonschema.validate(data, metrics_schema())
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
-
-
 def _cmd_compare(args: argparse.Namespace) -> int:
     from experiments.compare import compare, select_rows
     from experiments.report import write_report
     from ivrom.atomic import write_text_atomic
     from ivrom.exr import write_exr
     from reference import write_reference_exr
-    from reference.cli import resolve_reference_flags
+    from reference.cli import reference_settings
 
     scene = scene_from_args(args)
     if args.refine is not None:
         scene = scene.with_overrides([f"ivrom.refine={args.refine}"])
     rows = [r.strip() for r in args.rows.split(",")] if args.rows else None
     select_rows(rows)
+    settings = reference_settings(args, scene)
     out = Path(args.out or f"results/{scene.name}-{scene.content_hash()}")
     make_output_folder(out)
     check_writable(out / "metrics.json")
-    flags = resolve_reference_flags(args, scene)
     comparison = compare(
         scene,
         rows=rows,
-        spp=flags["spp"],
-        passes=flags["passes"],
-        seed=flags["seed"],
-        max_depth=flags["max_depth"],
+        settings=settings,
         cache_dir=args.cache_dir,
         use_cache=not args.no_cache,
         variant=args.variant,
@@ -152,32 +138,10 @@ def _cmd_metrics(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_reference_flags(p: argparse.ArgumentParser, *, no_cache: str) -> None:
-    """The reference's flags of every command that compares against one: ``--spp``,
-    ``--passes``, ``--seed`` (defaults from the scene's ``[reference]``, resolved by
-    :func:`reference.cli.resolve_reference_flags`), ``--variant``, ``--threads``, ``--no-cache``
-    (with its help text) and ``--cache-dir``."""
-    from reference.cli import _add_cache_dir
-
-    p.add_argument(
-        "--spp", type=_positive_int, help="reference spp, total (default: reference.spp)"
-    )
-    p.add_argument(
-        "--passes",
-        type=_positive_int,
-        help="independent reference passes (default: reference.passes)",
-    )
-    p.add_argument("--seed", type=int, help="reference seed (default: reference.seed)")
-    p.add_argument("--variant", help="Mitsuba variant (default: best that works)")
-    p.add_argument("--threads", type=_positive_int, help="DrJit threads")
-    p.add_argument("--no-cache", action="store_true", help=no_cache)
-    _add_cache_dir(p)
-
-
 def add_experiment_commands(sub) -> None:
     """Register ``compare``, ``converge``, ``metrics``, ``bench``, ``regress`` and ``calibrate``
     on the ``ivrom`` parser."""
-    from reference.cli import _add_cache_dir
+    from reference.cli import _add_cache_dir, add_reference_flags
 
     p = sub.add_parser(
         "compare",
@@ -188,7 +152,7 @@ def add_experiment_commands(sub) -> None:
     p.add_argument("--rows", help="comma-separated rows (default: all)")
     p.add_argument(
         "--refine",
-        type=_positive_int,
+        type=positive_int,
         metavar="M",
         help="render IVROM at refinement level M (ivrom.refine; cost about M^3; default: the "
         "scene's)",
@@ -246,7 +210,7 @@ def add_experiment_commands(sub) -> None:
     )
     p.add_argument("--update", action="store_true", help="rewrite the baselines, print changes")
     p.add_argument("--variant", help="Mitsuba variant (default: the baseline's where it works)")
-    p.add_argument("--threads", type=_positive_int, help="DrJit threads")
+    p.add_argument("--threads", type=positive_int, help="DrJit threads")
     p.add_argument(
         "--no-cache", action="store_true", help="render every reference anew, store nothing"
     )
@@ -300,6 +264,7 @@ def _cmd_regress(args: argparse.Namespace) -> int:
 
 def _add_calibrate_command(sub) -> None:
     """Register ``calibrate`` (its work lives in :mod:`experiments.calibrate`)."""
+    from reference.cli import add_reference_flags
 
     p = sub.add_parser(
         "calibrate",
@@ -327,7 +292,7 @@ def _add_calibrate_command(sub) -> None:
     p.add_argument("--out", help="calibrated scene TOML (default SCENE-calibrated.toml)")
     p.add_argument(
         "--max-evals",
-        type=_positive_int,
+        type=positive_int,
         default=200,
         help="evaluation cap of each Powell run (default 200)",
     )
@@ -345,7 +310,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         summary_lines,
     )
     from ivrom.atomic import write_text_atomic
-    from reference.cli import resolve_reference_flags
+    from reference.cli import reference_settings
 
     scene = scene_from_args(args)
     train, test = default_views(scene)
@@ -355,18 +320,11 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     if args.test_views is not None:
         test = parse_views(args.test_views, alpha, where="--test-views")
     out = check_writable(args.out or f"{scene.name}-calibrated.toml")
-    flags = resolve_reference_flags(args, scene)
-    if flags["max_depth"] != -1:
-        raise InputError(
-            "reference.max_depth: ivrom calibrate fits the unbounded estimator only (use -1)"
-        )
     settings = CalibrationSettings(
         train_views=train,
         test_views=test,
         objective=args.objective,
-        spp=flags["spp"],
-        passes=flags["passes"],
-        seed=flags["seed"],
+        reference=reference_settings(args, scene),
         max_evals=args.max_evals,
     )
     result = calibrate(

@@ -17,7 +17,7 @@ from __future__ import annotations
 import platform
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -25,6 +25,9 @@ from experiments.metrics import compute_floors, compute_metrics
 from ivrom import __version__, prepare, render
 from ivrom.errors import InputError
 from ivrom.scene import Scene
+
+if TYPE_CHECKING:
+    from reference.settings import ReferenceSettings
 
 __all__ = ["ROWS", "Comparison", "Row", "RowResult", "compare", "medium_mask"]
 
@@ -162,10 +165,7 @@ def compare(
     scene: Scene,
     *,
     rows: Sequence[str] | None = None,
-    spp: int = 1024,
-    passes: int = 8,
-    seed: int = 0,
-    max_depth: int = -1,
+    settings: ReferenceSettings | None = None,
     cache_dir=None,
     use_cache: bool = True,
     variant: str | None = None,
@@ -180,10 +180,9 @@ def compare(
     scene : Scene
     rows : sequence of str, optional
         Row names (default: all of :data:`ROWS`).
-    spp, passes, seed : int
-        The reference's total samples per pixel, independent passes and seed.
-    max_depth : int
-        Path depth cap of the ``multiple`` estimator (−1: unbounded, with Russian roulette).
+    settings : ReferenceSettings, optional
+        The reference's settings; default :meth:`reference.ReferenceSettings.from_scene` (the
+        scene's ``[reference]`` table).
     cache_dir, use_cache, variant, threads, progress
         Passed to :func:`reference.reference_cached`.
     mask : ndarray of bool, shape (H, W), optional
@@ -198,15 +197,12 @@ def compare(
     chosen = select_rows(rows)
     ref, key = reference_cached(
         scene,
+        settings,
         cache_dir=cache_dir,
         use_cache=use_cache,
         variant=variant,
         threads=threads,
         progress=progress,
-        spp=spp,
-        passes=passes,
-        seed=seed,
-        max_depth=max_depth,
     )
     # A refined level (ivrom.refine > 1) prepares its own finer volume inside render().
     prepared = prepare(scene) if scene.ivrom.refine == 1 else None

@@ -40,13 +40,16 @@ from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from experiments.compare import ROW_NAMES, Comparison, compare, select_rows
 from ivrom.atomic import make_output_folder
 from ivrom.errors import InputError
 from ivrom.refinement import MAX_REFINE
 from ivrom.scene import Scene
+
+if TYPE_CHECKING:
+    from reference.settings import ReferenceSettings
 
 __all__ = [
     "ASSUMED_ORDER",
@@ -403,10 +406,7 @@ def converge(
     *,
     levels: Sequence[int] = DEFAULT_LEVELS,
     rows: Sequence[str] | None = None,
-    spp: int,
-    passes: int,
-    seed: int,
-    max_depth: int = -1,
+    settings: ReferenceSettings | None = None,
     cache_dir=None,
     use_cache: bool = True,
     variant: str | None = None,
@@ -426,8 +426,9 @@ def converge(
         Refinement levels (:func:`check_levels`), coarse to fine.
     rows : sequence of str, optional
         Row names (default: all of :data:`experiments.compare.ROWS`).
-    spp, passes, seed, max_depth : int
-        The reference's total samples per pixel, passes, seed and path depth cap.
+    settings : ReferenceSettings, optional
+        The reference's settings; default :meth:`reference.ReferenceSettings.from_scene` (the
+        scene's ``[reference]`` table).
     cache_dir, use_cache : optional
         The reference cache; without it the reference is rendered once into a temporary
         folder and stored nowhere.
@@ -457,10 +458,7 @@ def converge(
             c = compare(
                 level_scene,
                 rows=chosen,
-                spp=spp,
-                passes=passes,
-                seed=seed,
-                max_depth=max_depth,
+                settings=settings,
                 cache_dir=store,
                 use_cache=cached_store,
                 variant=variant,
@@ -512,8 +510,8 @@ def converge(
     ref = comparisons[0].reference
     prov = ref.provenance
     reference = {
-        "spp": int(prov.get("spp", spp)),
-        "passes": int(prov.get("passes", passes)),
+        "spp": int(prov["spp"]),
+        "passes": int(prov["passes"]),
         "variant": str(prov.get("variant", "")),
         "key": comparisons[0].reference_key,
         "cached": bool(ref.cached),
@@ -692,8 +690,8 @@ def format_table(convergence: Convergence) -> list[str]:
 # Command line
 def add_converge_command(sub) -> None:
     """Register ``converge`` on the ``ivrom`` parser."""
-    from experiments.cli import add_reference_flags
-    from ivrom.cli import add_scene_arguments
+    from ivrom.arguments import add_scene_arguments
+    from reference.cli import add_reference_flags
 
     p = sub.add_parser(
         "converge",
@@ -720,9 +718,9 @@ def add_converge_command(sub) -> None:
 
 
 def _cmd_converge(args: argparse.Namespace) -> int:
-    from ivrom.atomic import write_text_atomic
-    from ivrom.cli import check_writable, scene_from_args
-    from reference.cli import resolve_reference_flags
+    from ivrom.arguments import scene_from_args
+    from ivrom.atomic import check_writable, write_text_atomic
+    from reference.cli import reference_settings
 
     # Every input is checked before the output folder exists: bad input leaves no files.
     levels = parse_levels(args.levels)
@@ -731,7 +729,7 @@ def _cmd_converge(args: argparse.Namespace) -> int:
     scene = scene_from_args(args)
     for m in levels:
         scene.with_overrides([f"ivrom.refine={m}"])
-    flags = resolve_reference_flags(args, scene)
+    settings = reference_settings(args, scene)
     out = Path(args.out or f"results/{scene.name}-converge-{scene.content_hash()}")
     make_output_folder(out)
     check_writable(out / "converge.json")
@@ -739,10 +737,7 @@ def _cmd_converge(args: argparse.Namespace) -> int:
         scene,
         levels=levels,
         rows=rows,
-        spp=flags["spp"],
-        passes=flags["passes"],
-        seed=flags["seed"],
-        max_depth=flags["max_depth"],
+        settings=settings,
         cache_dir=args.cache_dir,
         use_cache=not args.no_cache,
         variant=args.variant,

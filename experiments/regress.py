@@ -356,6 +356,7 @@ def measure_case(
         rows as stored in a baseline.
     """
     from experiments.compare import compare
+    from reference.settings import ReferenceSettings
 
     scene = case.scene.with_overrides(overrides) if overrides else case.scene
     per_seed: list[dict[str, Any]] = []
@@ -365,9 +366,11 @@ def measure_case(
         c = compare(
             scene,
             rows=case.settings.rows,
-            spp=case.settings.spp,
-            passes=case.settings.passes,
-            seed=seed,
+            # Only spp, passes and seed come from the case: the scene's [reference] table does
+            # not enter a baseline.
+            settings=ReferenceSettings(
+                spp=case.settings.spp, passes=case.settings.passes, seed=seed
+            ),
             cache_dir=cache_dir,
             use_cache=use_cache,
             variant=variant,

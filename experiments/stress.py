@@ -564,7 +564,7 @@ def _specular(n: float) -> Callable[[StressContext], Check]:
 
 def _albedo(value: float) -> Callable[[StressContext], Check]:
     def run(ctx: StressContext) -> Check:
-        from reference import render_reference
+        from reference import ReferenceSettings, render_reference
 
         s = ctx.scene(
             _blobs(8),
@@ -574,7 +574,7 @@ def _albedo(value: float) -> Callable[[StressContext], Check]:
         )
         imgs = ctx.render_all(s)
         t0 = time.perf_counter()
-        ref = render_reference(s, spp=16, passes=4, seed=0)
+        ref = render_reference(s, ReferenceSettings(spp=16, passes=4, seed=0))
         seconds = time.perf_counter() - t0
         parts = {"single": np.asarray(ref.single), "multiple": np.asarray(ref.multiple)}
         for name, img in parts.items():
@@ -799,8 +799,7 @@ def add_stress_command(sub) -> None:
 
 
 def _cmd_stress(args) -> int:
-    from ivrom.atomic import make_output_folder, write_text_atomic
-    from ivrom.cli import check_writable
+    from ivrom.atomic import check_writable, make_output_folder, write_text_atomic
 
     out = Path(args.out or f"results/stress-{'quick' if args.quick else 'full'}")
     make_output_folder(out)

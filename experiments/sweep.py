@@ -64,6 +64,7 @@ from typing import Any
 
 import numpy as np
 
+from experiments.sweep_results import RESULTS_FILE, SPEC_FILE, ResultsLog, read_results
 from ivrom.atomic import make_output_folder, write_text_atomic
 from ivrom.errors import InputError
 from ivrom.scene import Scene, builtin_scenes, load_scene, scene_from_dict
@@ -83,8 +84,6 @@ __all__ = [
     "run_sweep",
 ]
 
-RESULTS_FILE = "results.jsonl"
-SPEC_FILE = "sweep.json"
 MODES = ("product", "zip")
 _TOP_KEYS = {"base", "mode", "set", "axes", "labels", "quick"}
 # BT.709 luminance weights: the energies recorded per row are mean luminances over the mask.
@@ -519,9 +518,11 @@ def _compare_point(
     base: Scene, point: Point, cache_dir: str | None, variant: str | None, threads: int
 ) -> dict[str, Any]:
     from experiments.compare import compare
+    from reference.settings import ReferenceSettings
 
     scene = point_scene(base, point.params)
-    settings = scene.reference
+    # Points vary the reference as reference.spp and so on: the point scene's own table.
+    settings = ReferenceSettings.from_scene(scene)
     scene_hash = scene.content_hash()
     if scene.ivrom.threads == 0:
         # IVROM's default is one thread per CPU: on a worker that shares the machine that would
@@ -529,10 +530,7 @@ def _compare_point(
         scene = scene.replace(ivrom=dataclasses.replace(scene.ivrom, threads=threads))
     c = compare(
         scene,
-        spp=settings.spp,
-        passes=settings.passes,
-        max_depth=settings.max_depth,
-        seed=settings.seed,
+        settings=settings,
         cache_dir=cache_dir,
         variant=variant,
         threads=threads,
@@ -567,55 +565,6 @@ def _compare_point(
         "mask_pixels": int(c.mask.sum()),
         "rows": rows,
     }
-
-
-# -- results ------------------------------------------------------------------------------------
-def read_results(path: str | Path, *, repair: bool = False) -> dict[str, dict[str, Any]]:
-    """The last record of each point id in a ``results.jsonl``.
-
-    Lines that are not whole JSON objects with an ``id`` are ignored: only the last line can be
-    one (a write cut off by a kill). With ``repair`` such a tail is cut off the file, so that the
-    next appended record starts on a line of its own.
-    """
-    path = Path(path)
-    if not path.is_file():
-        return {}
-    data = path.read_bytes()
-    if repair and data and not data.endswith(b"\n"):
-        cut = data.rfind(b"\n") + 1
-        with open(path, "r+b") as f:
-            f.truncate(cut)
-            f.flush()
-            os.fsync(f.fileno())
-        data = data[:cut]
-    out: dict[str, dict[str, Any]] = {}
-    for line in data.splitlines():
-        try:
-            rec = json.loads(line)
-        except (ValueError, UnicodeDecodeError):
-            continue
-        if isinstance(rec, dict) and isinstance(rec.get("id"), str):
-            out[rec["id"]] = rec
-    return out
-
-
-class _ResultsLog:
-    """Appends records to ``results.jsonl``, each flushed and fsynced: a line is whole or, cut
-    off by a kill, is the last line, which the next run removes."""
-
-    def __init__(self, path: Path) -> None:
-        try:
-            self._file = open(path, "a", encoding="utf-8")
-        except OSError as e:
-            raise InputError(f"cannot write {path}: {e.strerror or e}") from None
-
-    def append(self, record: dict[str, Any]) -> None:
-        self._file.write(json.dumps(record, allow_nan=False, separators=(",", ":")) + "\n")
-        self._file.flush()
-        os.fsync(self._file.fileno())
-
-    def close(self) -> None:
-        self._file.close()
 
 
 # -- the driver ---------------------------------------------------------------------------------
@@ -829,7 +778,7 @@ def run_sweep(
     if todo:
         with contextlib.ExitStack() as stack:
             active = client or stack.enter_context(_client(scheduler, workers, dashboard))
-            log = _ResultsLog(out / RESULTS_FILE)
+            log = ResultsLog(out / RESULTS_FILE)
             stack.callback(log.close)
             if scheduler is not None:
                 try:
@@ -992,7 +941,7 @@ def add_sweep_commands(sub) -> None:
 
 
 def _cmd_sweep(args) -> int:
-    from ivrom.cli import check_writable
+    from ivrom.atomic import check_writable
 
     if args.scheduler is not None and (args.workers is not None or args.dashboard):
         raise InputError("--workers and --dashboard apply to the embedded cluster, not --scheduler")

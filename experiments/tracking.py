@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from experiments.sweep_results import RESULTS_FILE, SPEC_FILE, read_results
 from ivrom.atomic import atomic_path, write_text_atomic
 from ivrom.errors import InputError
 
@@ -56,8 +57,6 @@ def load_sweep_results(out: str | Path) -> tuple[dict[str, Any], list[dict[str, 
     InputError
         The folder holds no sweep (no ``sweep.json``) or it is unreadable.
     """
-    from experiments.sweep import RESULTS_FILE, SPEC_FILE, read_results
-
     out = Path(out)
     try:
         spec = json.loads((out / SPEC_FILE).read_text())

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import sys
@@ -11,49 +10,11 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from ivrom.arguments import add_scene_arguments, scene_from_args
 from ivrom.atomic import check_writable
 from ivrom.errors import InputError
 
 __all__ = ["add_scene_arguments", "check_writable", "main", "scene_from_args"]
-
-
-def add_scene_arguments(parser: argparse.ArgumentParser, *, optional: bool = False) -> None:
-    """The scene positional (a built-in name or a TOML path) and repeatable ``--set`` overrides."""
-    if optional:
-        parser.add_argument("scene", nargs="?", default="phantom", help="scene name or .toml path")
-    else:
-        parser.add_argument("scene", help="built-in scene name (see `ivrom scenes`) or .toml path")
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a scene key in dotted TOML syntax, e.g. --set ivrom.w_direct=0",
-    )
-    parser.add_argument(
-        "--volume",
-        metavar="FILE",
-        help="volume file or DICOM directory (.npy .npz .nii .nii.gz .nrrd .nhdr .raw, DICOM "
-        "folder): sets volume.source, with the file's own spacing, before any --set",
-    )
-
-
-def scene_from_args(args: argparse.Namespace):
-    """Load the scene named on the command line with its overrides (``--volume`` first)."""
-    from ivrom.scene import load_scene
-
-    if not getattr(args, "volume", None):
-        return load_scene(args.scene, args.overrides)
-    # The file replaces the scene's volume: its own spacing (not the scene's) unless --set gives
-    # one, and the scene takes the file's name.
-    path = os.path.abspath(os.path.expanduser(args.volume))
-    scene = load_scene(args.scene)
-    scene = scene.replace(
-        volume=dataclasses.replace(scene.volume, source=path, spacing=None),
-        name=os.path.basename(path.rstrip(os.sep)).split(".")[0] or scene.name,
-    )
-    return scene.with_overrides(args.overrides)
 
 
 def _cmd_presets(args: argparse.Namespace) -> int:
@@ -161,26 +122,41 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
     s.set_defaults(func=_cmd_render)
 
-    for register in _extensions():
+    for register in _EXTENSIONS:
         register(sub)
     return p
 
 
-def _extensions() -> list[Callable]:
-    """Sub-commands from the other packages, registered if present."""
-    found = []
-    for module, name in (
-        ("reference.cli", "add_reference_commands"),
-        ("experiments.cli", "add_experiment_commands"),
-    ):
-        try:
-            mod = __import__(module, fromlist=[name])
-        except ModuleNotFoundError as e:
-            if e.name and module.startswith(e.name):
-                continue
-            raise
-        found.append(getattr(mod, name))
-    return found
+# The entry point is the one place where ivrom reaches into the packages above it (layering:
+# ivrom <- reference <- experiments): `ivrom reference`, `ivrom compare` and the rest are
+# commands of the one `ivrom` program. Each registration imports its package's command module
+# inside a function, so that importing ivrom never imports them, and none of those modules
+# imports mitsuba at module level, so that `ivrom --help` stays fast. A package that is not
+# installed leaves its commands out.
+def _add_reference_commands(sub) -> None:
+    """``reference`` and ``cache`` (:mod:`reference.cli`)."""
+    try:
+        from reference.cli import add_reference_commands
+    except ModuleNotFoundError as e:
+        if e.name in ("reference", "reference.cli"):
+            return
+        raise
+    add_reference_commands(sub)
+
+
+def _add_experiment_commands(sub) -> None:
+    """``compare``, ``converge``, ``sweep`` and the comparator's other commands
+    (:mod:`experiments.cli`)."""
+    try:
+        from experiments.cli import add_experiment_commands
+    except ModuleNotFoundError as e:
+        if e.name in ("experiments", "experiments.cli"):
+            return
+        raise
+    add_experiment_commands(sub)
+
+
+_EXTENSIONS: tuple[Callable, ...] = (_add_reference_commands, _add_experiment_commands)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

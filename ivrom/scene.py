@@ -26,7 +26,7 @@ __all__ = [
     "IvromSettings",
     "Light",
     "Phase",
-    "ReferenceSettings",
+    "ReferenceTable",
     "Scene",
     "Transfer",
     "VolumeSpec",
@@ -40,8 +40,8 @@ _MAX_PIXELS_PER_AXIS = 16384
 #: ivrom.refine: the level of :mod:`ivrom.refinement` (m³ the voxels).
 _MAX_REFINE = 8
 #: The reference needs this many passes for its standard errors; equals
-#: ``reference.estimators.MIN_PASSES`` (a test checks), kept here so the scene format does not
-#: import the renderer.
+#: ``reference.settings.MIN_PASSES`` (a test checks), kept here so the scene format does not
+#: import the reference.
 _MIN_REFERENCE_PASSES = 4
 
 
@@ -175,13 +175,16 @@ class IvromSettings:
 
 
 @dataclass(frozen=True)
-class ReferenceSettings:
+class ReferenceTable:
     """``[reference]``: the Mitsuba reference's estimator settings for this scene.
 
+    ``reference.ReferenceSettings.from_scene`` turns them into the reference's settings object,
+    whose other fields have no place in a scene; these defaults are that object's defaults too.
     ``ivrom reference`` and ``ivrom compare`` take them as the defaults of ``--spp``, ``--passes``
-    and ``--seed`` (``ivrom reference`` also of ``--max-depth``; the comparison needs the
-    unbounded estimator and refuses a cap); sweeps vary them as ``reference.spp`` and so on. They
-    do not enter the reference scene's hash (the cache hashes the estimator settings on their own).
+    and ``--seed`` (``ivrom reference`` also of ``--max-depth``; ``ivrom calibrate`` fits the
+    unbounded estimator and refuses a cap); sweeps vary them as ``reference.spp`` and so on.
+    They do not enter the reference scene's hash (the cache hashes the estimator settings on
+    their own).
 
     Attributes
     ----------
@@ -211,7 +214,7 @@ class Scene:
     camera: Camera = Camera()
     phase: Phase = Phase()
     ivrom: IvromSettings = IvromSettings()
-    reference: ReferenceSettings = ReferenceSettings()
+    reference: ReferenceTable = ReferenceTable()
     name: str = "scene"
     base_dir: str = "."
 
@@ -299,7 +302,7 @@ _TABLES: dict[str, type] = {
     "camera": Camera,
     "phase": Phase,
     "ivrom": IvromSettings,
-    "reference": ReferenceSettings,
+    "reference": ReferenceTable,
 }
 
 _CHOICES = {
@@ -481,9 +484,10 @@ def _validate(s: Scene) -> None:
     _validate_reference(s.reference)
 
 
-def _validate_reference(r: ReferenceSettings) -> None:
-    # The same rules as reference.estimators.validate_settings, so that a scene that loads is a
-    # scene whose reference can be rendered.
+def _validate_reference(r: ReferenceTable) -> None:
+    # The same rules as reference.settings.ReferenceSettings (a test checks), so that a scene
+    # that loads is a scene whose reference can be rendered; repeated here because the scene
+    # format may not import the reference.
     if r.passes < _MIN_REFERENCE_PASSES:
         raise InputError(f"scene: reference.passes must be at least {_MIN_REFERENCE_PASSES}")
     if r.spp < r.passes:

@@ -2,8 +2,9 @@
 
 Public API
 ----------
-render_reference(scene, *, spp, passes, seed, variant=None, threads=None, ...) -> ReferenceResult
-reference_cached(scene, *, cache_dir=None, use_cache=True, ...) -> (ReferenceResult, key)
+ReferenceSettings(spp=1024, passes=8, seed=0, ...): from_scene / replace / replace_from_args
+render_reference(scene, settings=None, *, variant=None, threads=None, ...) -> ReferenceResult
+reference_cached(scene, settings=None, *, cache_dir=None, use_cache=True, ...) -> (result, key)
 ReferenceCache(root=None): get / put / entries / clear;  cache_key, default_cache_dir
 choose_variant(requested=None) -> str;  activate(variant, threads=None)
 to_mitsuba_dict(scene, ...) -> dict;  translate(scene, ...) -> Translation;  plan_layout(...)
@@ -34,6 +35,7 @@ from reference.estimators import (  # noqa: E402
     render_reference,
     write_reference_exr,
 )
+from reference.settings import ReferenceSettings  # noqa: E402
 from reference.translate import (  # noqa: E402
     MediumLayout,
     Translation,
@@ -49,6 +51,7 @@ __all__ = [
     "MediumLayout",
     "ReferenceCache",
     "ReferenceResult",
+    "ReferenceSettings",
     "Translation",
     "activate",
     "cache_key",

@@ -25,15 +25,14 @@ from ivrom.errors import InputError
 from ivrom.scene import Scene
 from reference.estimators import (
     FORMAT_VERSION,
-    MIN_PASSES,
     ReferenceResult,
     as_cached,
     read_reference_exr,
     reference_scene,
     render_reference,
-    validate_settings,
     write_reference_exr,
 )
+from reference.settings import ReferenceSettings
 from reference.variant import choose_variant, configure_llvm_path, log
 
 __all__ = [
@@ -63,23 +62,23 @@ def _versions() -> dict[str, str]:
     return {"mitsuba": mi.__version__, "drjit": dr.__version__}
 
 
-def cache_key(scene: Scene, settings: dict[str, Any], variant: str) -> str:
+def cache_key(scene: Scene, settings: ReferenceSettings, variant: str) -> str:
     """The cache key of a reference request (hex, 24 characters).
 
     Parameters
     ----------
     scene : Scene
-        Its ``[ivrom]`` table does not enter the key.
-    settings : dict
-        The estimator settings passed to :func:`reference.estimators.render_reference` (JSON-ready
-        values), without the thread count or progress flags.
+        Its ``[ivrom]`` and ``[reference]`` tables do not enter the key
+        (:func:`reference.estimators.reference_scene`).
+    settings : ReferenceSettings
+        The estimator settings, hashed as :meth:`ReferenceSettings.cache_record` gives them.
     variant : str
         The resolved Mitsuba variant.
     """
     record = {
         "format": FORMAT_VERSION,
         "scene": reference_scene(scene).content_hash(),
-        "settings": settings,
+        "settings": settings.cache_record(),
         "variant": variant,
         **_versions(),
     }
@@ -213,48 +212,39 @@ class ReferenceCache:
 
 def reference_cached(
     scene: Scene,
+    settings: ReferenceSettings | None = None,
     *,
     cache_dir: str | Path | None = None,
     use_cache: bool = True,
     variant: str | None = None,
     threads: int | None = None,
     progress: bool | None = None,
-    spp: int = 256,
-    passes: int = MIN_PASSES,
-    seed: int = 0,
-    max_depth: int = -1,
-    rr_depth: int | None = None,
-    integrator: str = "volpath",
-    crop: bool = True,
-    bricks: str | int = "auto",
-    target_rel_stderr: float | None = None,
-    max_seconds: float | None = None,
 ) -> tuple[ReferenceResult, str]:
     """:func:`reference.estimators.render_reference` through the cache.
 
     A repeated request returns the stored result without rendering; any changed setting, scene
-    table other than ``[ivrom]``, version or variant misses. ``use_cache=False`` renders and stores
-    nothing.
+    table other than ``[ivrom]`` and ``[reference]``, version or variant misses.
+    ``use_cache=False`` renders and stores nothing.
+
+    Parameters
+    ----------
+    scene : Scene
+    settings : ReferenceSettings, optional
+        Default :meth:`ReferenceSettings.from_scene` (the scene's ``[reference]`` table).
+    cache_dir : str or Path, optional
+        Default :func:`default_cache_dir`.
+    use_cache : bool
+    variant, threads, progress
+        As for :func:`reference.estimators.render_reference`.
 
     Returns
     -------
     (ReferenceResult, str)
         The result (``cached`` tells whether it came from the cache) and its cache key.
     """
+    if settings is None:
+        settings = ReferenceSettings.from_scene(scene)
     cache = ReferenceCache(cache_dir)
-    settings = {
-        "spp": spp,
-        "passes": passes,
-        "seed": seed,
-        "max_depth": max_depth,
-        "rr_depth": rr_depth,
-        "integrator": integrator,
-        "crop": crop,
-        "bricks": bricks,
-        "target_rel_stderr": target_rel_stderr,
-        "max_seconds": max_seconds,
-    }
-    validate_settings(**settings)
     resolved = choose_variant(variant, cache_dir=cache.root)
     key = cache_key(scene, settings, resolved)
     if use_cache:
@@ -264,11 +254,11 @@ def reference_cached(
             return hit, key
     result = render_reference(
         scene,
+        settings,
         variant=resolved,
         threads=threads,
         progress=progress,
         probe_cache_dir=cache.root,
-        **settings,
     )
     if use_cache:
         cache.put(key, result)

@@ -1,8 +1,10 @@
 """``ivrom reference`` and ``ivrom cache``: the reference's command line.
 
-:func:`add_reference_commands` registers both on the main parser's subparsers; each handler is
-``fn(args) -> int`` (``args.func``) and raises :class:`~ivrom.errors.InputError` for bad input,
-which the main CLI prints as one line before exiting with status 2.
+:func:`add_reference_commands` registers both on the main parser's subparsers;
+:func:`add_reference_flags` adds the reference's flags to a comparator command, and
+:func:`reference_settings` turns a command line into :class:`~reference.ReferenceSettings`. Each
+handler is ``fn(args) -> int`` (``args.func``) and raises :class:`~ivrom.errors.InputError` for
+bad input, which the main CLI prints as one line before exiting with status 2.
 """
 
 from __future__ import annotations
@@ -15,50 +17,53 @@ import time
 from pathlib import Path
 from typing import Any
 
+from ivrom.arguments import add_scene_arguments, positive_int, scene_from_args
 from ivrom.atomic import atomic_path
-from ivrom.cli import add_scene_arguments, scene_from_args
 from ivrom.errors import InputError
 from ivrom.scene import Scene
 from reference.cache import ReferenceCache, reference_cached
-from reference.estimators import MIN_PASSES, write_reference_exr
+from reference.estimators import write_reference_exr
+from reference.settings import DEFAULT_MAX_SECONDS, INTEGRATORS, MIN_PASSES, ReferenceSettings
 from reference.variant import VARIANTS
 
 __all__ = [
     "add_reference_commands",
-    "resolve_reference_flags",
+    "add_reference_flags",
+    "reference_settings",
     "run_cache_clear",
     "run_cache_list",
     "run_reference",
 ]
 
+_DEFAULTS = ReferenceSettings()
+
 
 def _bricks(text: str) -> str | int:
+    # Parsing only: the range is ReferenceSettings' to check.
     if text in ("auto", "off"):
         return text
     try:
-        value = int(text)
+        return int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(
             f"expected auto, off or a brick size, got {text!r}"
         ) from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"brick size must be positive, got {value}")
-    return value
 
 
-def resolve_reference_flags(args: argparse.Namespace, scene: Scene) -> dict[str, int]:
-    """``spp``, ``passes``, ``seed`` and ``max_depth``: each flag as given, else the scene's
-    ``[reference]`` value.
+def reference_settings(args: argparse.Namespace, scene: Scene) -> ReferenceSettings:
+    """The reference settings of a command line: each flag as given, else the scene's
+    ``[reference]`` value, else the default (:meth:`ReferenceSettings.replace_from_args`).
 
-    The flags' argparse default is ``None`` so that "not given" can be told from "given as the
-    default"; an ``args`` without one of the attributes (a command that has no such flag) takes
-    the scene's value too.
+    Every reference flag's argparse default is ``None`` so that "not given" can be told from
+    "given as the default"; a command without one of the flags takes the scene's value or the
+    default too.
+
+    Raises
+    ------
+    InputError
+        An impossible value, named with its flag.
     """
-    out = {}
-    for name in ("spp", "passes", "seed", "max_depth"):
-        value = getattr(args, name, None)
-        out[name] = getattr(scene.reference, name) if value is None else value
-    return out
+    return ReferenceSettings.from_scene(scene).replace_from_args(args)
 
 
 def _add_cache_dir(p: argparse.ArgumentParser) -> None:
@@ -68,6 +73,24 @@ def _add_cache_dir(p: argparse.ArgumentParser) -> None:
         default=None,
         help="reference cache folder (default: $IVROM_CACHE or ~/.cache/ivrom)",
     )
+
+
+def add_reference_flags(p: argparse.ArgumentParser, *, no_cache: str) -> None:
+    """The reference's flags of every command that compares against one: ``--spp``,
+    ``--passes``, ``--seed`` (defaults from the scene's ``[reference]``, resolved by
+    :func:`reference_settings`), ``--variant``, ``--threads``, ``--no-cache`` (with its help
+    text) and ``--cache-dir``."""
+    p.add_argument("--spp", type=positive_int, help="reference spp, total (default: reference.spp)")
+    p.add_argument(
+        "--passes",
+        type=positive_int,
+        help="independent reference passes (default: reference.passes)",
+    )
+    p.add_argument("--seed", type=int, help="reference seed (default: reference.seed)")
+    p.add_argument("--variant", help="Mitsuba variant (default: best that works)")
+    p.add_argument("--threads", type=positive_int, help="DrJit threads")
+    p.add_argument("--no-cache", action="store_true", help=no_cache)
+    _add_cache_dir(p)
 
 
 def add_reference_commands(subparsers: Any) -> None:
@@ -119,9 +142,9 @@ def add_reference_commands(subparsers: Any) -> None:
     )
     p.add_argument(
         "--integrator",
-        choices=("volpath", "volpathmis"),
-        default="volpath",
-        help="(default volpath)",
+        choices=INTEGRATORS,
+        default=None,
+        help=f"(default {_DEFAULTS.integrator})",
     )
     p.add_argument(
         "--target-rel-stderr",
@@ -134,15 +157,19 @@ def add_reference_commands(subparsers: Any) -> None:
         "--max-seconds",
         type=float,
         default=None,
-        help="time budget with --target-rel-stderr (default 600)",
+        help=f"time budget with --target-rel-stderr (default {DEFAULT_MAX_SECONDS:g})",
     )
     p.add_argument(
-        "--no-crop", dest="crop", action="store_false", help="do not crop the medium's box"
+        "--no-crop",
+        dest="crop",
+        action="store_false",
+        default=None,
+        help="do not crop the medium's box",
     )
     p.add_argument(
         "--bricks",
         type=_bricks,
-        default="auto",
+        default=None,
         help="medium bricks: auto (cost model, default), off, or a brick size in voxels",
     )
     p.add_argument(
@@ -174,24 +201,14 @@ def run_reference(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     scene = scene_from_args(args)
     output = args.output if args.output is not None else Path(f"{scene.name}-reference.exr")
-    flags = resolve_reference_flags(args, scene)
     result, key = reference_cached(
         scene,
+        reference_settings(args, scene),
         cache_dir=args.cache_dir,
         use_cache=args.use_cache,
         variant=args.variant,
         threads=args.threads,
         progress=args.progress,
-        spp=flags["spp"],
-        passes=flags["passes"],
-        seed=flags["seed"],
-        max_depth=flags["max_depth"],
-        rr_depth=args.rr_depth,
-        integrator=args.integrator,
-        crop=args.crop,
-        bricks=args.bricks,
-        target_rel_stderr=args.target_rel_stderr,
-        max_seconds=args.max_seconds,
     )
     cached_file = ReferenceCache(args.cache_dir).path(key) if args.use_cache else None
     if cached_file is not None and cached_file.is_file():

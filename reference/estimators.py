@@ -34,13 +34,15 @@ import numpy as np
 
 from ivrom.errors import InputError
 from ivrom.exr import read_exr, read_rgb, write_exr
-from ivrom.scene import IvromSettings, ReferenceSettings, Scene, Transfer
+from ivrom.scene import IvromSettings, ReferenceTable, Scene, Transfer
+from reference.settings import MIN_PASSES, SINGLE_DEPTH, ReferenceSettings
 from reference.translate import integrator_dict, translate
 from reference.variant import activate, choose_variant
 
 __all__ = [
     "ESTIMATORS",
     "FORMAT_VERSION",
+    "MIN_PASSES",
     "SINGLE_DEPTH",
     "ReferenceResult",
     "pass_seed",
@@ -49,12 +51,10 @@ __all__ = [
     "relative_stderr",
     "render_reference",
     "roulette",
-    "validate_settings",
     "write_reference_exr",
 ]
 
 ESTIMATORS: tuple[str, ...] = ("single", "multiple", "multiple_only")
-SINGLE_DEPTH = 2
 #: Bumped whenever the estimators or the mapping of a scene onto Mitsuba (ivrom.frames) change
 #: meaning; part of the cache key. 2: the paper's view angles became the camera's own rotations.
 #: 3: air between the medium and every cube face; the roulette rule of :func:`roulette`.
@@ -118,8 +118,6 @@ def roulette(
 
 #: Samples (pixels × spp) per ``mi.render`` call; more passes are used beyond it.
 MAX_SAMPLES_PER_CALL = 1 << 24
-MIN_PASSES = 4
-DEFAULT_MAX_SECONDS = 600.0
 
 _INTEGRATOR_NOTE = (
     "volpath: unbiased for RGB albedo with a one-channel sigma_t; volpathmis agrees within "
@@ -175,7 +173,7 @@ def reference_scene(scene: Scene) -> Scene:
     same setting passed as a flag give the same key. ``transfer.sigma_i_ratio`` is IVROM's alone
     (Mitsuba never reads it) and is reset too."""
     transfer = replace(scene.transfer, sigma_i_ratio=Transfer().sigma_i_ratio)
-    return scene.replace(ivrom=IvromSettings(), reference=ReferenceSettings(), transfer=transfer)
+    return scene.replace(ivrom=IvromSettings(), reference=ReferenceTable(), transfer=transfer)
 
 
 def pass_seed(seed: int, index: int) -> int:
@@ -250,62 +248,12 @@ def _progress(total: int, enabled: bool | None):
     return tqdm(total=total, unit="pass", desc="reference", file=sys.stderr, disable=disable)
 
 
-def validate_settings(
-    spp,
-    passes,
-    seed,
-    max_depth=-1,
-    target_rel_stderr=None,
-    max_seconds=None,
-    rr_depth=None,
-    **_ignored,
-) -> None:
-    """Check estimator settings before anything is probed or rendered.
-
-    Raises
-    ------
-    InputError
-        The first impossible setting, named as its command-line option.
-    """
-    target = target_rel_stderr
-    if isinstance(passes, bool) or not isinstance(passes, int) or passes < MIN_PASSES:
-        raise InputError(f"--passes must be an integer of at least {MIN_PASSES}, got {passes!r}")
-    if isinstance(spp, bool) or not isinstance(spp, int) or spp < passes:
-        raise InputError(f"--spp must be an integer of at least --passes ({passes}), got {spp!r}")
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise InputError(f"--seed must be a non-negative integer, got {seed!r}")
-    if target is not None and not (target > 0 and math.isfinite(target)):
-        raise InputError(f"--target-rel-stderr must be positive, got {target!r}")
-    if max_seconds is not None:
-        if target is None:
-            raise InputError("--max-seconds needs --target-rel-stderr")
-        if not max_seconds > 0:
-            raise InputError(f"--max-seconds must be positive, got {max_seconds!r}")
-    if isinstance(max_depth, bool) or not isinstance(max_depth, int):
-        raise InputError(f"--max-depth must be an integer, got {max_depth!r}")
-    if max_depth != -1 and max_depth < SINGLE_DEPTH:
-        raise InputError(f"--max-depth must be -1 or at least {SINGLE_DEPTH}, got {max_depth}")
-    if rr_depth is not None and (
-        isinstance(rr_depth, bool) or not isinstance(rr_depth, int) or rr_depth < 1
-    ):
-        raise InputError(f"--rr-depth must be a positive integer, got {rr_depth!r}")
-
-
 def render_reference(
     scene: Scene,
+    settings: ReferenceSettings | None = None,
     *,
-    spp: int = 256,
-    passes: int = MIN_PASSES,
-    seed: int = 0,
     variant: str | None = None,
     threads: int | None = None,
-    max_depth: int = -1,
-    rr_depth: int | None = None,
-    integrator: str = "volpath",
-    crop: bool = True,
-    bricks: str | int = "auto",
-    target_rel_stderr: float | None = None,
-    max_seconds: float | None = None,
     progress: bool | None = None,
     probe_cache_dir: Path | None = None,
 ) -> ReferenceResult:
@@ -315,30 +263,13 @@ def render_reference(
     ----------
     scene : Scene
         Its ``[ivrom]`` table is ignored (see :func:`reference_scene`).
-    spp : int
-        Samples per pixel in total, split over the passes (at least ``passes``).
-    passes : int
-        ``K ≥ 4`` passes with distinct seeds (:func:`pass_seed`) give the standard errors.
-    seed : int
-        Base seed; the same seed gives the same images.
+    settings : ReferenceSettings, optional
+        Samples, passes, seed, integrator, depths, medium layout and the stopping rule; default
+        :meth:`ReferenceSettings.from_scene` (the scene's ``[reference]`` table).
     variant : str, optional
         Mitsuba variant; default :func:`reference.variant.choose_variant`.
     threads : int, optional
         DrJit worker threads (``dr.set_thread_count``); default: DrJit's (all cores).
-    max_depth : int
-        The multiple estimator's depth: −1 every order (as :func:`roulette` resolves it), or a
-        stated cap ≥ 2.
-    rr_depth : int, optional
-        Depth from which Russian roulette may end paths; default :func:`roulette`'s rule.
-    integrator : str
-        ``volpath`` (default, see the module notes) or ``volpathmis``.
-    crop, bricks
-        Medium layout (:func:`reference.translate.plan_layout`); they change speed, not the mean.
-    target_rel_stderr : float, optional
-        Keep adding passes of the same size until :func:`relative_stderr` of every rendered
-        estimator is below this, or ``max_seconds`` (default 600) would be exceeded.
-    max_seconds : float, optional
-        Wall-clock budget for adding passes (only with ``target_rel_stderr``).
     progress : bool, optional
         A tqdm bar over passes on stderr; default: only when stderr is a terminal.
     probe_cache_dir : Path, optional
@@ -351,38 +282,41 @@ def render_reference(
     Raises
     ------
     InputError
-        Impossible parameters or an unusable scene.
+        An unusable scene or variant (impossible settings cannot be constructed).
     """
-    validate_settings(spp, passes, seed, max_depth, target_rel_stderr, max_seconds, rr_depth)
+    if settings is None:
+        settings = ReferenceSettings.from_scene(scene)
     t_start = time.perf_counter()
     variant = choose_variant(variant, cache_dir=probe_cache_dir)
     mi = activate(variant, threads)
     import drjit as dr
 
     ref = reference_scene(scene)
-    tr = translate(ref, integrator=integrator, crop=crop, bricks=bricks)
-    depth, rr, rule = roulette(tr.albedo_max, max_depth, rr_depth)
+    tr = translate(ref, integrator=settings.integrator, crop=settings.crop, bricks=settings.bricks)
+    depth, rr, rule = roulette(tr.albedo_max, settings.max_depth, settings.rr_depth)
     mi_scene = mi.load_dict(tr.scene_dict)
     # Single scattering ends at depth 2, before any roulette.
-    single_integrator = mi.load_dict(integrator_dict(integrator, SINGLE_DEPTH, MITSUBA_RR_DEPTH))
-    multiple_integrator = mi.load_dict(integrator_dict(integrator, depth, rr))
+    single_integrator = mi.load_dict(
+        integrator_dict(settings.integrator, SINGLE_DEPTH, MITSUBA_RR_DEPTH)
+    )
+    multiple_integrator = mi.load_dict(integrator_dict(settings.integrator, depth, rr))
     if tr.albedo_zero:
         skip_reason = "albedo is zero wherever sigma_t is not: multiple equals single"
-    elif max_depth == SINGLE_DEPTH:
+    elif settings.max_depth == SINGLE_DEPTH:
         skip_reason = "max_depth is 2: multiple equals single"
     else:
         skip_reason = None
     setup_seconds = time.perf_counter() - t_start
 
     height, width = ref.camera.height, ref.camera.width
-    sizes = _pass_sizes(spp, passes, width * height)
+    sizes = _pass_sizes(settings.spp, settings.passes, width * height)
     acc = {name: _Accumulator() for name in ESTIMATORS}
     seconds = {"single": 0.0, "multiple": 0.0}
     seeds: list[int] = []
     spp_per_pass: list[int] = []
 
     def run_pass(n: int) -> None:
-        s = pass_seed(seed, len(seeds))
+        s = pass_seed(settings.seed, len(seeds))
         t0 = time.perf_counter()
         single = _render(mi, mi_scene, single_integrator, n, s)
         t1 = time.perf_counter()
@@ -402,16 +336,14 @@ def render_reference(
         names = ("single",) if skip_reason else ("single", "multiple")
         return {k: relative_stderr(acc[k].mean, acc[k].stderr()) for k in names}
 
-    budget = None
-    if target_rel_stderr is not None:
-        budget = DEFAULT_MAX_SECONDS if max_seconds is None else float(max_seconds)
+    budget = settings.budget_seconds
     with _progress(len(sizes), progress) as bar:
         for n in sizes:
             run_pass(n)
             bar.update(1)
-        if target_rel_stderr is not None:
+        if settings.target_rel_stderr is not None:
             n = sizes[0]
-            while max(current_rel().values()) > target_rel_stderr:
+            while max(current_rel().values()) > settings.target_rel_stderr:
                 elapsed = time.perf_counter() - t_start
                 per_pass = (seconds["single"] + seconds["multiple"]) / len(seeds)
                 if elapsed + per_pass > budget:
@@ -434,16 +366,16 @@ def render_reference(
         "drjit": dr.__version__,
         "variant": variant,
         "threads": int(dr.thread_count()) if variant.startswith("llvm") else threads,
-        "integrator": integrator,
+        "integrator": settings.integrator,
         "integrator_note": _INTEGRATOR_NOTE,
         "spp": int(sum(spp_per_pass)),
-        "spp_requested": int(spp),
+        "spp_requested": int(settings.spp),
         "passes": len(seeds),
         "spp_per_pass": spp_per_pass,
-        "seed": int(seed),
+        "seed": int(settings.seed),
         "seeds": seeds,
         "max_depth": {"single": SINGLE_DEPTH, "multiple": int(depth)},
-        "max_depth_requested": int(max_depth),
+        "max_depth_requested": int(settings.max_depth),
         "rr_depth": int(rr),
         "roulette": rule,
         "albedo_max": tr.albedo_max,
@@ -455,9 +387,13 @@ def render_reference(
         "scene_toml": ref.to_toml(),
         "volume_shape": list(tr.shape_zyx),
         "image": [int(height), int(width)],
-        "medium": {**tr.summary(), "crop_enabled": bool(crop), "bricks_setting": bricks},
+        "medium": {
+            **tr.summary(),
+            "crop_enabled": bool(settings.crop),
+            "bricks_setting": settings.bricks,
+        },
         "rel_stderr": {"statistic": _STATISTIC, **rel},
-        "target_rel_stderr": target_rel_stderr,
+        "target_rel_stderr": settings.target_rel_stderr,
         "max_seconds": budget,
         "seconds": {
             "setup": setup_seconds,

@@ -50,6 +50,7 @@ from ivrom.frames import VolumeGeometry, mitsuba_transforms
 from ivrom.presets import resolve_transfer
 from ivrom.scene import Scene
 from ivrom.volume import load_volume
+from reference.settings import INTEGRATORS
 
 __all__ = [
     "CROSSING_COST",
@@ -101,9 +102,6 @@ BRICK_SHRINK = 1e-3
 #: too, it would travel that brick as vacuum.
 GAP_EPSILONS = 2.0
 _RAY_EPSILON = 1500.0 * 2.0**-24
-
-#: Integrators unbiased for RGB albedo with a scalar σ_t; see ``reference.estimators``.
-INTEGRATORS = ("volpath", "volpathmis")
 
 
 @dataclass(frozen=True)
@@ -520,7 +518,6 @@ def translate(
     max_depth: int = -1,
     rr_depth: int = 5,
     integrator: str = "volpath",
-    spp: int = 1,
     crop: bool = True,
     bricks: str | int = "auto",
     volume: np.ndarray | None = None,
@@ -532,8 +529,6 @@ def translate(
     scene : Scene
     max_depth, rr_depth, integrator
         See :func:`integrator_dict`.
-    spp : int
-        The sampler's sample count (``mi.render(spp=…)`` overrides it per pass).
     crop, bricks
         See :func:`plan_layout`.
     volume : ndarray, shape (nz, ny, nx), optional
@@ -575,7 +570,8 @@ def translate(
                 "pixel_format": "rgb",
                 "component_format": "float32",
             },
-            "sampler": {"type": "independent", "sample_count": int(spp)},
+            # One sample: every render passes its own count (mi.render(spp=…)), per pass.
+            "sampler": {"type": "independent", "sample_count": 1},
         },
         "light": {
             "type": "directional",

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from ivrom import load_scene, render
-from reference import render_reference
+from reference import ReferenceSettings, render_reference
 
 # Registration: the cross-correlation peak within a quarter pixel of zero shift (issue 3).
 SHIFT_TOLERANCE_PX = 0.25
@@ -67,7 +67,7 @@ def test_registration_detector_sees_a_one_pixel_shift():
 def test_hollow_shadowed_single_scattering_agrees_with_mitsuba(light):
     scene = load_scene("hollow", [f"light.direction={light}", "ivrom.w_direct=0"])
     ivrom_image = render(scene, "direct").image
-    ref = render_reference(scene, spp=512, passes=4, seed=1)
+    ref = render_reference(scene, ReferenceSettings(spp=512, passes=4, seed=1))
     single = ref.mean["single"]
     shift = registration_shift(single, ivrom_image)
     assert np.all(np.abs(shift) <= SHIFT_TOLERANCE_PX), shift

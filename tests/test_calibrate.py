@@ -22,9 +22,10 @@ from experiments.calibrate import (
 from ivrom import load_scene
 from ivrom.cli import main
 from ivrom.errors import InputError
+from reference import ReferenceSettings
 
 SET = ["camera.width=24", "camera.height=24"]
-REF = {"spp": 64, "passes": 4, "seed": 0}
+REF = ReferenceSettings(spp=64, passes=4, seed=0)
 TRAIN, TEST = "beta:0,120", "60,240"
 MAX_EVALS = 40
 
@@ -46,7 +47,7 @@ def settings(scene):
         train_views=parse_views(TRAIN, a),
         test_views=parse_views(TEST, a),
         max_evals=MAX_EVALS,
-        **REF,
+        reference=REF,
     )
 
 
@@ -111,9 +112,9 @@ def test_cli_is_deterministic_and_its_toml_reproduces_the_error(
         table, name = key.split(".")
         assert getattr(getattr(loaded, table), name) == value
     assert (loaded.reference.spp, loaded.reference.passes) == (64, 4)
-    again = score_views(loaded, settings.test_views, cache_dir=cache_dir, **REF)
+    again = score_views(loaded, settings.test_views, cache_dir=cache_dir, settings=REF)
     assert again.values == result.test.after.values
-    before = score_views(scene, settings.test_views, cache_dir=cache_dir, **REF)
+    before = score_views(scene, settings.test_views, cache_dir=cache_dir, settings=REF)
     assert before.values == result.test.before.values
 
 

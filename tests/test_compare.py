@@ -13,6 +13,7 @@ from experiments.compare import ROWS, compare
 from ivrom import load_scene
 from ivrom.cli import main
 from ivrom.exr import write_exr
+from reference import ReferenceSettings
 
 
 # relMSE over n values of a perfect image is a mean of n squared Gaussian errors: its relative
@@ -37,7 +38,8 @@ def _slab(width: int = 32) -> tuple:
 
 def test_shadow_row_of_the_slab_is_within_its_noise_floor(cache_dir):
     scene, interior = _slab()
-    c = compare(scene, rows=["shadow"], spp=1024, passes=4, cache_dir=cache_dir, mask=interior)
+    settings = ReferenceSettings(spp=1024, passes=4)
+    c = compare(scene, rows=["shadow"], settings=settings, cache_dir=cache_dir, mask=interior)
     m = c.row("shadow").metrics
     n = 3 * int(interior.sum())
     assert abs(m["relmse"] / m["relmse_floor"] - 1) < _floor_tolerance(n)
@@ -49,7 +51,8 @@ def test_a_known_bias_is_seen_above_the_floor(cache_dir):
     relMSE, far above the floor at 1024 spp, and the noise-corrected value recovers it."""
     scene, interior = _slab()
     paper = scene.with_overrides(["ivrom.shadow='paper'"])
-    c = compare(paper, rows=["shadow"], spp=1024, passes=4, cache_dir=cache_dir, mask=interior)
+    settings = ReferenceSettings(spp=1024, passes=4)
+    c = compare(paper, rows=["shadow"], settings=settings, cache_dir=cache_dir, mask=interior)
     m = c.row("shadow").metrics
     bias = 2 / (1 + np.exp(-0.1)) - 1
     assert m["relmse"] > m["relmse_floor"] * (1 + _floor_tolerance(3 * int(interior.sum())))
@@ -100,12 +103,12 @@ def test_schema_rejects_a_malformed_metrics_file():
 
 def test_second_compare_takes_the_reference_from_the_cache(cache_dir):
     scene, _ = _slab(16)
-    first = compare(scene, rows=["absorption"], spp=16, passes=4, cache_dir=cache_dir)
+    settings = ReferenceSettings(spp=16, passes=4)
+    first = compare(scene, rows=["absorption"], settings=settings, cache_dir=cache_dir)
     again = compare(
         scene.with_overrides(["ivrom.w_indirect=0.5", "transfer.sigma_i_ratio=0.8"]),
         rows=["absorption"],
-        spp=16,
-        passes=4,
+        settings=settings,
         cache_dir=cache_dir,
     )
     assert again.reference.cached and again.reference_key == first.reference_key

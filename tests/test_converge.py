@@ -22,6 +22,7 @@ from experiments.converge import (
 from ivrom import load_scene
 from ivrom.cli import main
 from ivrom.errors import InputError
+from reference import ReferenceSettings
 
 # A small hollow shell (24 × 28 × 32 voxels, 24² pixels): levels 1 and 2 render in well under
 # a second, the reference in about two.
@@ -44,9 +45,7 @@ def hollow_study(cache_dir):
         scene,
         levels=(1, 2),
         rows=["shadow", "direct"],
-        spp=SPP,
-        passes=PASSES,
-        seed=0,
+        settings=ReferenceSettings(spp=SPP, passes=PASSES, seed=0),
         cache_dir=cache_dir,
         progress=False,
     )
@@ -196,9 +195,7 @@ def test_three_levels_on_a_tiny_slab(cache_dir):
         scene,
         levels=(1, 2, 4),
         rows=["shadow"],
-        spp=64,
-        passes=4,
-        seed=0,
+        settings=ReferenceSettings(spp=64, passes=4, seed=0),
         cache_dir=cache_dir,
         progress=False,
     )
@@ -220,9 +217,7 @@ def test_without_the_cache_the_reference_is_rendered_once_and_not_stored(tmp_pat
         scene,
         levels=(1, 2),
         rows=["absorption"],
-        spp=16,
-        passes=4,
-        seed=3,
+        settings=ReferenceSettings(spp=16, passes=4, seed=3),
         cache_dir=tmp_path,
         use_cache=False,
         progress=True,

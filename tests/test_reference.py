@@ -33,6 +33,7 @@ from reference.estimators import (
     render_reference,
     write_reference_exr,
 )
+from reference.settings import ReferenceSettings
 from reference.translate import (
     Brick,
     box_matrices,
@@ -70,12 +71,12 @@ def mitsuba_variant():
     return activate(VARIANT, threads=2)
 
 
-def render(scene, **kw):
-    kw.setdefault("spp", 64)
-    kw.setdefault("passes", 4)
-    kw.setdefault("seed", 0)
-    kw.setdefault("progress", False)
-    return render_reference(scene, variant=VARIANT, **kw)
+def render(scene, *, threads=None, **settings):
+    """A reference of ``scene``: 64 spp in 4 passes, seed 0, unless ``settings`` say otherwise."""
+    settings = {"spp": 64, "passes": 4, "seed": 0, **settings}
+    return render_reference(
+        scene, ReferenceSettings(**settings), variant=VARIANT, threads=threads, progress=False
+    )
 
 
 def pooled(result, estimator: str, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -585,31 +586,31 @@ def _tiny():
 
 
 def test_cache_hits_misses_and_ignores_the_ivrom_table(tmp_path, monkeypatch):
-    kw = {"cache_dir": tmp_path, "spp": 8, "passes": 4, "variant": VARIANT, "progress": False}
-    first, key = reference_cached(_tiny(), **kw)
+    eight = ReferenceSettings(spp=8, passes=4)
+    kw = {"cache_dir": tmp_path, "variant": VARIANT, "progress": False}
+    first, key = reference_cached(_tiny(), eight, **kw)
     assert not first.cached
 
     def no_render(*a, **k):
         raise AssertionError("rendered although cached")
 
     monkeypatch.setattr("reference.cache.render_reference", no_render)
-    again, key2 = reference_cached(_tiny(), **kw)
+    again, key2 = reference_cached(_tiny(), eight, **kw)
     assert again.cached and key2 == key
     np.testing.assert_array_equal(again.multiple, first.multiple)
     # [ivrom] does not change the reference: same entry.
     tweaked = _tiny().with_overrides(["ivrom.w_direct=0.5", 'ivrom.shadow="paper"'])
-    assert reference_cached(tweaked, **kw)[0].cached
+    assert reference_cached(tweaked, eight, **kw)[0].cached
     monkeypatch.undo()
     # Any other change misses.
-    assert cache_key(_tiny().with_overrides(["light.irradiance=[2.0,1.0,1.0]"]), {}, VARIANT) != (
-        cache_key(_tiny(), {}, VARIANT)
-    )
-    assert not reference_cached(_tiny(), **{**kw, "spp": 12})[0].cached
-    assert not reference_cached(_tiny(), **{**kw, "seed": 1})[0].cached
-    assert not reference_cached(_tiny().with_overrides(["camera.width=10"]), **kw)[0].cached
+    brighter = _tiny().with_overrides(["light.irradiance=[2.0,1.0,1.0]"])
+    assert cache_key(brighter, eight, VARIANT) != cache_key(_tiny(), eight, VARIANT)
+    assert not reference_cached(_tiny(), eight.replace(spp=12), **kw)[0].cached
+    assert not reference_cached(_tiny(), eight.replace(seed=1), **kw)[0].cached
+    assert not reference_cached(_tiny().with_overrides(["camera.width=10"]), eight, **kw)[0].cached
     assert len(ReferenceCache(tmp_path).entries()) == 4
     # --no-cache neither reads nor writes.
-    fresh, _ = reference_cached(_tiny(), **{**kw, "use_cache": False})
+    fresh, _ = reference_cached(_tiny(), eight, **kw, use_cache=False)
     assert not fresh.cached
     assert len(ReferenceCache(tmp_path).entries()) == 4
 
@@ -626,7 +627,9 @@ def test_interrupted_render_leaves_no_entry(tmp_path, monkeypatch):
 
     monkeypatch.setattr(estimators, "_render", dies_on_third)
     with pytest.raises(KeyboardInterrupt):
-        reference_cached(_tiny(), cache_dir=tmp_path, spp=8, variant=VARIANT, progress=False)
+        reference_cached(
+            _tiny(), ReferenceSettings(spp=8), cache_dir=tmp_path, variant=VARIANT, progress=False
+        )
     folder = tmp_path / "reference"
     assert not folder.exists() or list(folder.iterdir()) == []
     assert ReferenceCache(tmp_path).entries() == []
@@ -640,17 +643,19 @@ def test_interrupted_write_leaves_no_entry(tmp_path, monkeypatch):
 
     monkeypatch.setattr(ivrom.exr.OpenEXR, "File", broken_file)
     with pytest.raises(KeyboardInterrupt):
-        reference_cached(_tiny(), cache_dir=tmp_path, spp=8, variant=VARIANT, progress=False)
+        reference_cached(
+            _tiny(), ReferenceSettings(spp=8), cache_dir=tmp_path, variant=VARIANT, progress=False
+        )
     assert list((tmp_path / "reference").iterdir()) == []
 
 
 def test_damaged_entry_is_a_miss(tmp_path):
-    kw = {"cache_dir": tmp_path, "spp": 8, "variant": VARIANT, "progress": False}
-    _, key = reference_cached(_tiny(), **kw)
+    kw = {"cache_dir": tmp_path, "variant": VARIANT, "progress": False}
+    _, key = reference_cached(_tiny(), ReferenceSettings(spp=8), **kw)
     ReferenceCache(tmp_path).path(key).write_bytes(b"not an exr")
-    again, _ = reference_cached(_tiny(), **kw)
+    again, _ = reference_cached(_tiny(), ReferenceSettings(spp=8), **kw)
     assert not again.cached
-    assert reference_cached(_tiny(), **kw)[0].cached
+    assert reference_cached(_tiny(), ReferenceSettings(spp=8), **kw)[0].cached
 
 
 def test_default_cache_dir_follows_the_environment(monkeypatch, tmp_path):
@@ -693,6 +698,7 @@ def test_public_api_is_exported():
     assert {
         "render_reference",
         "reference_cached",
+        "ReferenceSettings",
         "choose_variant",
         "to_mitsuba_dict",
         "write_reference_exr",

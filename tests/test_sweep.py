@@ -216,48 +216,48 @@ def test_truncated_last_line_is_ignored_and_repaired(tmp_path):
 
 # -- [reference] --------------------------------------------------------------------------------
 def test_reference_table_validates_like_the_reference():
-    from reference.estimators import MIN_PASSES, validate_settings
     from reference.estimators import reference_scene as ref_scene
+    from reference.settings import MIN_PASSES, ReferenceSettings
 
     scene = load_scene("phantom", ["reference.spp=64", "reference.passes=4", "reference.seed=3"])
-    r = scene.reference
+    r = ReferenceSettings.from_scene(scene)
     assert (r.spp, r.passes, r.seed, r.max_depth) == (64, 4, 3, -1)
-    validate_settings(r.spp, r.passes, r.seed, r.max_depth)
-    for bad in (
-        f"reference.passes={MIN_PASSES - 1}",
-        "reference.spp=2",
-        "reference.seed=-1",
-        "reference.max_depth=1",
+    for field, bad in (
+        ("passes", MIN_PASSES - 1),
+        ("spp", 2),
+        ("seed", -1),
+        ("max_depth", 1),
     ):
-        with pytest.raises(InputError, match="reference"):
-            load_scene("phantom", [bad])
-    load_scene("phantom", [f"reference.passes={MIN_PASSES}", "reference.max_depth=2"])
+        with pytest.raises(InputError, match=f"reference.{field} "):
+            load_scene("phantom", [f"reference.{field}={bad}"])
+        with pytest.raises(InputError, match=f"reference setting {field} "):
+            ReferenceSettings(**{field: bad})
+    edge = load_scene("phantom", [f"reference.passes={MIN_PASSES}", "reference.max_depth=2"])
+    at_edge = ReferenceSettings.from_scene(edge).replace(spp=MIN_PASSES)
+    assert (at_edge.spp, at_edge.passes, at_edge.max_depth) == (MIN_PASSES, MIN_PASSES, 2)
     # The reference scene leaves [reference] out: its settings enter the cache key on their own.
     assert ref_scene(scene).content_hash() == ref_scene(load_scene("phantom")).content_hash()
 
 
 def test_cache_key_ignores_the_reference_table():
     from reference.cache import cache_key
+    from reference.settings import ReferenceSettings
 
-    settings = {"spp": 16, "passes": 4, "seed": 0}
+    settings = ReferenceSettings(spp=16, passes=4, seed=0)
     base = load_scene("phantom")
     key = cache_key(base, settings, "scalar_rgb")
     assert cache_key(base.with_overrides(["reference.seed=0"]), settings, "scalar_rgb") == key
     assert cache_key(base.with_overrides(["reference.spp=64"]), settings, "scalar_rgb") == key
-    assert cache_key(base, {**settings, "seed": 1}, "scalar_rgb") != key
+    assert cache_key(base, settings.replace(seed=1), "scalar_rgb") != key
 
 
 def test_reference_and_compare_take_their_defaults_from_the_scene(tmp_path, capsys, cache_dir):
-    from reference.cli import resolve_reference_flags
+    from reference.cli import reference_settings
+    from reference.settings import ReferenceSettings
 
     scene = load_scene("phantom", ["reference.spp=24", "reference.seed=5"])
     given = argparse.Namespace(spp=None, passes=6, seed=None, max_depth=None)
-    assert resolve_reference_flags(given, scene) == {
-        "spp": 24,
-        "passes": 6,
-        "seed": 5,
-        "max_depth": -1,
-    }
+    assert reference_settings(given, scene) == ReferenceSettings(spp=24, passes=6, seed=5)
     sets = []
     for item in ["camera.width=8", "camera.height=8", "reference.spp=8", "reference.passes=4"]:
         sets += ["--set", item]

@@ -27,7 +27,7 @@ from transport import (
 )
 
 from ivrom.scene import load_scene
-from reference import render_reference
+from reference import ReferenceSettings, render_reference
 
 SIGMAS = 3.0
 MODEL_RTOL = 1e-3
@@ -103,7 +103,9 @@ def test_reference_single_scattering_of_finite_slabs(geometry, tau, scale):
         extent=scale * 4.0,
         px=4,
     )
-    r = render_reference(scene, spp=4096, passes=8, seed=3, max_depth=2, progress=False)
+    r = render_reference(
+        scene, ReferenceSettings(spp=4096, passes=8, seed=3, max_depth=2), progress=False
+    )
     p = 1.0 / (4.0 * math.pi)
     form = single_scattering_transmitted if behind else single_scattering_reflected
     expected = form(tau, omega, p, mu0, mu)
@@ -137,7 +139,7 @@ def test_h_function_moment_identity():
 @pytest.mark.parametrize("omega", [0.5, 0.9, 0.99])
 def test_reference_multiple_follows_the_h_function_law(omega, mu0):
     scene = _semi_infinite(omega, mu0)
-    r = render_reference(scene, spp=4096, passes=16, seed=1, progress=False)
+    r = render_reference(scene, ReferenceSettings(spp=4096, passes=16, seed=1), progress=False)
     expected = semi_infinite_reflectance(omega, math.cos(math.acos(mu0)), 1.0)
     mean, se = _pooled(r, "multiple")
     assert abs(mean - expected) <= SIGMAS * se + MODEL_RTOL * expected, (mean, expected, se)
@@ -151,7 +153,10 @@ STDERR_RATIO_TOLERANCE = 0.25
 def test_reference_error_bars_hold_at_albedo_099():
     scene = _semi_infinite(0.99, 1.0)
     runs = [
-        _pooled(render_reference(scene, spp=4096, passes=16, seed=s, progress=False), "multiple")
+        _pooled(
+            render_reference(scene, ReferenceSettings(spp=4096, passes=16, seed=s), progress=False),
+            "multiple",
+        )
         for s in (10, 11)
     ]
     (m0, e0), (m1, e1) = runs
@@ -260,7 +265,9 @@ def test_reference_silhouette_is_the_box_coverage_of_each_pixel():
             f"camera.height={px}",
         ],
     )
-    r = render_reference(scene, spp=4096, passes=8, seed=5, max_depth=2, progress=False)
+    r = render_reference(
+        scene, ReferenceSettings(spp=4096, passes=8, seed=5, max_depth=2), progress=False
+    )
     extent = 2.0 * (n / 2) * math.sqrt(3.0)
     edges = -extent / 2 + extent / px * np.arange(px + 1)
     cover = np.clip(

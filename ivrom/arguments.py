@@ -1,0 +1,63 @@
+"""The command-line arguments every command shares: the scene, its overrides, positive counts.
+
+Apart from :mod:`ivrom.cli` so that the other packages' commands can build on them without
+importing the entry point, which dispatches to those commands (no import cycle).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+
+__all__ = ["add_scene_arguments", "positive_int", "scene_from_args"]
+
+
+def add_scene_arguments(parser: argparse.ArgumentParser, *, optional: bool = False) -> None:
+    """The scene positional (a built-in name or a TOML path) and repeatable ``--set`` overrides."""
+    if optional:
+        parser.add_argument("scene", nargs="?", default="phantom", help="scene name or .toml path")
+    else:
+        parser.add_argument("scene", help="built-in scene name (see `ivrom scenes`) or .toml path")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a scene key in dotted TOML syntax, e.g. --set ivrom.w_direct=0",
+    )
+    parser.add_argument(
+        "--volume",
+        metavar="FILE",
+        help="volume file or DICOM directory (.npy .npz .nii .nii.gz .nrrd .nhdr .raw, DICOM "
+        "folder): sets volume.source, with the file's own spacing, before any --set",
+    )
+
+
+def scene_from_args(args: argparse.Namespace):
+    """Load the scene named on the command line with its overrides (``--volume`` first)."""
+    from ivrom.scene import load_scene
+
+    if not getattr(args, "volume", None):
+        return load_scene(args.scene, args.overrides)
+    # The file replaces the scene's volume: its own spacing (not the scene's) unless --set gives
+    # one, and the scene takes the file's name.
+    path = os.path.abspath(os.path.expanduser(args.volume))
+    scene = load_scene(args.scene)
+    scene = scene.replace(
+        volume=dataclasses.replace(scene.volume, source=path, spacing=None),
+        name=os.path.basename(path.rstrip(os.sep)).split(".")[0] or scene.name,
+    )
+    return scene.with_overrides(args.overrides)
+
+
+def positive_int(text: str) -> int:
+    """An argparse ``type``: a positive integer."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value

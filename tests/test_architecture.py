@@ -1,0 +1,162 @@
+"""The packages' import graph: no cycles, layers ivrom ← reference ← experiments, no __import__.
+
+The graph is read from the source with :mod:`ast`, every ``import`` statement counted, those
+inside functions and ``if TYPE_CHECKING:`` blocks included: an import deferred into a function
+still ties the two modules together, and a cycle through one only fails later, at run time.
+"""
+
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+#: Lower layers first: a module may import its own layer and those before it.
+LAYERS = ("ivrom", "reference", "experiments")
+#: The one way up: the ``ivrom`` entry point dispatches to the other packages' commands, each
+#: imported inside a function (ivrom/cli.py says why).
+ENTRY_POINT_DISPATCH = {("ivrom.cli", "reference.cli"), ("ivrom.cli", "experiments.cli")}
+
+
+def _modules() -> dict[str, Path]:
+    out = {}
+    for package in LAYERS:
+        for path in sorted((ROOT / package).rglob("*.py")):
+            parts = list(path.relative_to(ROOT).with_suffix("").parts)
+            if parts[-1] == "__init__":
+                parts.pop()
+            out[".".join(parts)] = path
+    return out
+
+
+MODULES = _modules()
+
+
+def _known(name: str) -> str | None:
+    """The project module ``name`` is, or lies in (``ivrom.scene.Scene`` → ``ivrom.scene``)."""
+    while name and name not in MODULES:
+        name = name.rpartition(".")[0]
+    return name or None
+
+
+def _imports(module: str, path: Path) -> list[tuple[str, bool]]:
+    """The project modules ``module`` imports, each with whether at module level."""
+    tree = ast.parse(path.read_text(), filename=str(path))
+    package = module if path.name == "__init__.py" else module.rpartition(".")[0]
+    top = {id(node) for node in tree.body}
+    out = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            targets = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                anchor = package.rsplit(".", node.level - 1)[0] if node.level > 1 else package
+                base = f"{anchor}.{base}" if base else anchor
+            # `from pkg import sub` imports the submodule pkg.sub where there is one.
+            targets = [
+                f"{base}.{a.name}" if f"{base}.{a.name}" in MODULES else base for a in node.names
+            ]
+        else:
+            continue
+        for target in targets:
+            found = _known(target)
+            if found is not None and found != module:
+                out.append((found, id(node) in top))
+    return out
+
+
+GRAPH = {m: _imports(m, p) for m, p in MODULES.items()}
+
+
+def _cycles(edges: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan), each sorted."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    found: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(edges[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            component = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                component.append(w)
+                if w == v:
+                    break
+            if len(component) > 1:
+                found.append(sorted(component))
+
+    for v in sorted(edges):
+        if v not in index:
+            visit(v)
+    return found
+
+
+def test_the_graph_sees_deferred_imports():
+    # A check on the checker: the entry point's dispatch is inside functions, and is seen.
+    edges = {(t, top) for t, top in GRAPH["ivrom.cli"]}
+    assert ("reference.cli", False) in edges and ("experiments.cli", False) in edges
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+
+
+def test_no_import_cycles():
+    edges = {m: {t for t, _ in imports} for m, imports in GRAPH.items()}
+    assert _cycles(edges) == []
+
+
+@pytest.mark.parametrize("module", sorted(MODULES))
+def test_layers_import_downwards_only(module):
+    layer = LAYERS.index(module.split(".")[0])
+    for target, top_level in GRAPH[module]:
+        if LAYERS.index(target.split(".")[0]) <= layer:
+            continue
+        assert (module, target) in ENTRY_POINT_DISPATCH, f"{module} imports {target}"
+        assert not top_level, f"{module} imports {target} at module level"
+
+
+@pytest.mark.parametrize("module", sorted(MODULES))
+def test_no_dynamic_imports(module):
+    tree = ast.parse(MODULES[module].read_text())
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Call):
+            f = node.func
+            name = (
+                f.id if isinstance(f, ast.Name) else f.attr if isinstance(f, ast.Attribute) else ""
+            )
+            assert name not in ("__import__", "import_module"), f"{module}:{node.lineno}"
+
+
+def test_importing_the_cli_imports_neither_the_other_packages_nor_mitsuba():
+    code = (
+        "import sys, ivrom.cli; "
+        "print(sorted({m.split('.')[0] for m in sys.modules} & {'reference', 'experiments', "
+        "'mitsuba', 'drjit'}))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+
+
+def test_building_the_parser_does_not_import_mitsuba():
+    # `ivrom --help` registers every command: none of their modules may pull in Mitsuba.
+    code = (
+        "import sys, ivrom.cli; ivrom.cli._parser(); "
+        "print(sorted({m.split('.')[0] for m in sys.modules} & {'mitsuba', 'drjit'}))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
