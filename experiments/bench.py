@@ -12,7 +12,11 @@ Sections of ``bench.json`` (docs/design.md §7 for the anchors):
   IVROM's error over IVROM's seconds, per row;
 - ``skipping``: each exact shortcut on and off, alternated, with repeats;
 - ``scaling``: frame time against voxel and pixel counts, with fitted exponents;
-- ``reference_speed``: Mitsuba's paths per second on the phantom, llvm against scalar.
+- ``reference_speed``: Mitsuba's paths per second on the phantom, llvm against scalar;
+- ``peers``: other volume renderers on the paper workload's volume, image and views, alternated
+  with IVROM's ``blinn-phong`` and ``ivrom`` frames (:mod:`experiments.peers`): per peer its
+  per-frame seconds, preprocessing, threads, IVROM's frames measured beside it and the ratios
+  IVROM / peer, or ``{"skipped": reason}`` where the peer cannot run here.
 
 Every ratio is measured in one run with its two sides alternated, repeated (min and median kept):
 the machine is shared and noisy. Mitsuba timings exclude JIT compilation (a warm-up render at the
@@ -53,6 +57,8 @@ SEED_TABLE_1 = {
     "ratio_ivrom_over_blinn_phong": 2.12,
 }
 PAPER_MODELS = ("blinn-phong", "direct", "ivrom")
+#: IVROM's models timed beside each peer.
+PEER_MODELS = ("blinn-phong", "ivrom")
 
 
 @dataclass(frozen=True)
@@ -568,11 +574,13 @@ def time_vs_error(cfg: BenchConfig, cache_dir: Path | None) -> dict[str, Any]:
     """Section b."""
     from experiments.compare import ROWS, medium_mask
     from experiments.metrics import compute_floors, relmse
-    from reference import reference_cached
+    from reference import ReferenceSettings, reference_cached
 
     scene = _phantom(cfg.tve_shape, cfg.tve_px)
     ref, key = reference_cached(
-        scene, cache_dir=cache_dir, spp=cfg.tve_reference_spp, passes=8, seed=20260101
+        scene,
+        ReferenceSettings(spp=cfg.tve_reference_spp, passes=8, seed=20260101),
+        cache_dir=cache_dir,
     )
     prepared = prepare(scene)
     absorption = render(scene, "absorption", prepared=prepared).image
@@ -685,7 +693,7 @@ def time_vs_error(cfg: BenchConfig, cache_dir: Path | None) -> dict[str, Any]:
 # -- c: what skipping buys -------------------------------------------------------------------
 def skipping(cfg: BenchConfig, cache_dir: Path | None) -> dict[str, Any]:
     """Section c: each exact shortcut against the same code with it off."""
-    from reference import reference_cached, render_reference
+    from reference import ReferenceSettings, reference_cached, render_reference
 
     base = _phantom(cfg.skip_shape, cfg.skip_px)
     prepared = prepare(base)
@@ -738,7 +746,8 @@ def skipping(cfg: BenchConfig, cache_dir: Path | None) -> dict[str, Any]:
 
     def ref_run(**kw):
         def run():
-            r = render_reference(ref_scene, spp=cfg.reference_skip_spp, passes=4, seed=3, **kw)
+            settings = ReferenceSettings(spp=cfg.reference_skip_spp, passes=4, seed=3, **kw)
+            r = render_reference(ref_scene, settings)
             return r.seconds, r.multiple
 
         run()
@@ -747,26 +756,18 @@ def skipping(cfg: BenchConfig, cache_dir: Path | None) -> dict[str, Any]:
     out["reference_crop"] = _side_by_side(ref_run(crop=True), ref_run(crop=False), reps)
     out["reference_bricks"] = _side_by_side(ref_run(bricks="auto"), ref_run(bricks="off"), reps)
     out["reference_bricks"]["note"] = "'auto' chooses bricks (per-brick majorants) by a cost model"
+    cached = ReferenceSettings(spp=cfg.reference_skip_spp, passes=4, seed=5)
     with tempfile.TemporaryDirectory() as tmp:
-        reference_cached(ref_scene, cache_dir=tmp, spp=cfg.reference_skip_spp, passes=4, seed=5)
+        reference_cached(ref_scene, cached, cache_dir=tmp)
 
         def hit():
             t0 = time.perf_counter()
-            r, _ = reference_cached(
-                ref_scene, cache_dir=tmp, spp=cfg.reference_skip_spp, passes=4, seed=5
-            )
+            r, _ = reference_cached(ref_scene, cached, cache_dir=tmp)
             return time.perf_counter() - t0, r.multiple
 
         def miss():
             t0 = time.perf_counter()
-            r, _ = reference_cached(
-                ref_scene,
-                cache_dir=tmp,
-                use_cache=False,
-                spp=cfg.reference_skip_spp,
-                passes=4,
-                seed=5,
-            )
+            r, _ = reference_cached(ref_scene, cached, cache_dir=tmp, use_cache=False)
             return time.perf_counter() - t0, r.multiple
 
         out["reference_cache"] = _side_by_side(hit, miss, reps)
@@ -842,6 +843,146 @@ def reference_speed(cfg: BenchConfig) -> dict[str, Any]:
         }
     out["scene"] = {"shape_zyx": list(cfg.speed_shape), "image": [cfg.speed_px] * 2}
     return out
+
+
+# -- the peers child: IVROM here, the peer in its worker (experiments.peers) --------------------
+def _footprint(image: np.ndarray) -> np.ndarray:
+    """Pixels that show the medium: more than 1 % of the image's brightest."""
+    lum = np.asarray(image, dtype=np.float64)[..., :3].sum(axis=-1)
+    peak = float(lum.max())
+    return lum > 0.01 * peak if peak > 0 else np.zeros(lum.shape, dtype=bool)
+
+
+def _peers_child(params: dict[str, Any]) -> dict[str, Any]:
+    """The peer comparison in this process: IVROM here, VTK in its worker, alternated.
+
+    ``params``: ``shape`` ``[z, y, x]``, ``px``, ``views``, ``storage``, ``repeats``.
+    """
+    from experiments.peers import PeerFailed, VtkPeer, _peak_rss_mb, one_line, vtk_setup
+    from ivrom import prepare, render
+    from ivrom.compositing import resolve_threads
+    from ivrom.render import prepare_view
+    from ivrom.volume import load_volume
+
+    shape, px, storage = params["shape"], params["px"], params["storage"]
+    base = _phantom(shape, px, f"ivrom.storage='{storage}'", "camera.alpha_deg=-90")
+    scenes = [base.with_overrides([f"camera.beta_deg={b}"]) for b in paper_views(params["views"])]
+    models = PEER_MODELS
+    _warm_up(storage)
+    volume = load_volume(base)
+    workload = {
+        "shape_zyx": list(shape),
+        "image": [px, px],
+        "views": len(scenes),
+        "view_directions": [[round(float(c), 12) for c in s.view_direction] for s in scenes],
+        "storage": storage,
+        "repeats": params["repeats"],
+    }
+    t0 = time.perf_counter()
+    prepared = prepare(base)
+    for scene in scenes:
+        for model in models:
+            prepare_view(scene, model, prepared=prepared)
+    ivrom_pre = time.perf_counter() - t0
+    peer = None
+    try:
+        with tempfile.TemporaryDirectory(prefix="ivrom-peers-") as tmp:
+            t0 = time.perf_counter()
+            setup = vtk_setup(scenes, volume, Path(tmp))
+            convert_s = time.perf_counter() - t0
+            peer = VtkPeer()
+            info = peer.request(setup)
+            pre = peer.request({"cmd": "frame", "view": 0})
+            frames: dict[str, list[float]] = {m: [] for m in (*models, "vtk")}
+            for _ in range(params["repeats"]):
+                for i, scene in enumerate(scenes):
+                    for model in models:
+                        frames[model].append(render(scene, model, prepared=prepared).render_s)
+                    frames["vtk"].append(peer.request({"cmd": "frame", "view": i})["seconds"])
+            shot = Path(tmp) / "vtk0.npy"
+            peer.request({"cmd": "frame", "view": 0, "save": str(shot)})
+            vtk_image = np.load(shot)
+            if not vtk_image.any():
+                raise PeerFailed("VTK's image is black: its OpenGL context draws nothing")
+            ivrom_image = render(scenes[0], "blinn-phong", prepared=prepared).image
+            final = peer.close()
+    except (PeerFailed, OSError, ValueError) as e:
+        if peer is not None:
+            peer.kill()
+        return {"vtk": {"skipped": one_line(str(e))}}
+    a, b = _footprint(ivrom_image), _footprint(vtk_image)
+    union = int((a | b).sum())
+    vtk_s = _stats(frames["vtk"])
+    ivrom_s = {m: _stats(frames[m]) for m in models}
+    return {
+        "vtk": {
+            "renderer": "vtkFixedPointVolumeRayCastMapper",
+            "version": info["version"],
+            "render_window": info["render_window"],
+            "frame_s": vtk_s,
+            "frame_s_all": frames["vtk"],
+            "preprocess_s": pre["seconds"],
+            "preprocess_note": (
+                "VTK's first render (view 0): gradients and their encoding, the min-max "
+                "space-leaping volume, the shading tables and one frame"
+            ),
+            "setup_s": info["seconds"],
+            "setup_note": "loading the uint16 volume into vtkImageData and building the pipeline",
+            "convert_s": convert_s,
+            "convert_note": "IVROM's volume as uint16, written for the worker, and the request",
+            "threads": info["threads"],
+            "peak_rss_mb": final["peak_rss_mb"],
+            "volume_dtype": "uint16",
+            "value_map": setup["value_map"],
+            "shading": setup["shading"],
+            "sample_distance": setup["sample_distance"],
+            "opacity_unit_distance": setup["opacity_unit_distance"],
+            "footprint_iou_view0": float((a & b).sum() / union) if union else None,
+            "footprint_note": (
+                "pixels above 1 % of the brightest in IVROM's blinn-phong and VTK's image of "
+                "view 0, intersection over union: the same camera sees the same medium"
+            ),
+            "ivrom_frame_s": ivrom_s,
+            "ivrom_frame_s_all": {m: frames[m] for m in models},
+            "ivrom_preprocess_s": ivrom_pre,
+            "ivrom_preprocess_note": (
+                "prepare and prepare_view of both models for every view, as in paper_workload"
+            ),
+            "ivrom_threads": resolve_threads(base.ivrom.threads),
+            "ivrom_peak_rss_mb": _peak_rss_mb(),
+            "ratio_ivrom_over_peer": {
+                m: ivrom_s[m]["median"] / vtk_s["median"] for m in models if vtk_s["median"] > 0
+            },
+            "ratio_ivrom_over_peer_min": {
+                m: ivrom_s[m]["min"] / vtk_s["min"] for m in models if vtk_s["min"] > 0
+            },
+            "ratio_note": "IVROM's per-frame seconds over VTK's (medians; _min: minima)",
+            "workload": workload,
+        }
+    }
+
+
+# -- 4: peers --------------------------------------------------------------------------------
+def peers(cfg: BenchConfig) -> dict[str, Any]:
+    """Section 4: VTK's fixed-point ray caster beside IVROM on the paper workload's sizes (in a
+    child process; VTK in a worker of its own). A peer that cannot run is skipped with its
+    reason, never an error."""
+    from experiments.peers import one_line, vtk_missing
+
+    reason = vtk_missing()
+    if reason is not None:
+        return {"vtk": {"skipped": reason}}
+    params = {
+        "shape": list(cfg.paper_shape),
+        "px": cfg.paper_px,
+        "views": cfg.paper_views,
+        "storage": cfg.paper_storage,
+        "repeats": cfg.repeats,
+    }
+    try:
+        return _run_child("peers", params)
+    except (RuntimeError, subprocess.TimeoutExpired, ValueError) as e:
+        return {"vtk": {"skipped": one_line(str(e))}}
 
 
 # -- plots and the whole run -----------------------------------------------------------------
@@ -951,6 +1092,27 @@ def validate_bench_json(data: dict[str, Any]) -> None:
             raise ValueError(f"bench.json: skipping.{name} lacks on_s/off_s")
     if not {"voxel_exponent", "pixel_exponent"} <= set(data["scaling"]):
         raise ValueError("bench.json: scaling lacks its exponents")
+    for name, peer in (data.get("peers") or {}).items():
+        _validate_peer(name, peer)
+
+
+def _validate_peer(name: str, peer: dict[str, Any]) -> None:
+    """Raise ``ValueError`` unless ``peers.NAME`` is a skip with its reason or a timed peer."""
+    where = f"bench.json: peers.{name}"
+    if "skipped" in peer:
+        if not isinstance(peer["skipped"], str) or not peer["skipped"].strip():
+            raise ValueError(f"{where}.skipped must be a one-line reason")
+        return
+    for key in ("frame_s", "preprocess_s", "threads", "ivrom_frame_s", "ratio_ivrom_over_peer"):
+        if key not in peer:
+            raise ValueError(f"{where} lacks {key!r}")
+    if set(peer["frame_s"]) < {"min", "median", "max"}:
+        raise ValueError(f"{where}.frame_s lacks min/median/max")
+    for model in PEER_MODELS:
+        if set(peer["ivrom_frame_s"].get(model, {})) < {"min", "median", "max"}:
+            raise ValueError(f"{where}.ivrom_frame_s.{model} lacks min/median/max")
+        if model not in peer["ratio_ivrom_over_peer"]:
+            raise ValueError(f"{where}.ratio_ivrom_over_peer lacks {model!r}")
 
 
 def run_bench(
@@ -958,7 +1120,7 @@ def run_bench(
     out: Path,
     *,
     cache_dir: Path | None = None,
-    sections: tuple[str, ...] = ("paper", "tve", "skipping", "scaling", "speed"),
+    sections: tuple[str, ...] = ("paper", "tve", "skipping", "scaling", "speed", "peers"),
     log=None,
 ) -> dict[str, Any]:
     """Run the bench, write ``bench.json`` and the PNG plots into ``out``, return the data."""
@@ -979,6 +1141,7 @@ def run_bench(
         ("skipping", "skipping", lambda: skipping(cfg, cache_dir)),
         ("scaling", "scaling", lambda: scaling(cfg)),
         ("speed", "reference_speed", lambda: reference_speed(cfg)),
+        ("peers", "peers", lambda: peers(cfg)),
     ]
     for short, key, fn in steps:
         if short not in sections:
@@ -1034,12 +1197,44 @@ def summary_lines(data: dict[str, Any]) -> list[str]:
     if sc:
         v_exp, p_exp = sc["voxel_exponent"], sc["pixel_exponent"]
         lines.append(f"scaling exponents: voxels {v_exp:.2f}  pixels {p_exp:.2f}")
+    for name, peer in (data.get("peers") or {}).items():
+        lines.extend(_peer_lines(name, peer))
+    return lines
+
+
+def _peer_lines(name: str, peer: dict[str, Any]) -> list[str]:
+    """The summary's lines for one peer: its frames and IVROM's beside them, or its skip."""
+    if "skipped" in peer:
+        return [f"peer {name} skipped: {peer['skipped']}"]
+    w = peer.get("workload", {})
+    shape = "×".join(str(n) for n in w.get("shape_zyx", [])[::-1])
+    px = w.get("image", ["?"])[0]
+    f = peer["frame_s"]
+    lines = [
+        f"peer {name} ({peer.get('renderer', name)} {peer.get('version', '')}, "
+        f"{peer['threads']} threads) on {shape} at {px}², {w.get('views')} views × "
+        f"{w.get('repeats')}:",
+        f"  {name:18s} min {f['min']:.3f}  median {f['median']:.3f} s   "
+        f"preprocess {peer['preprocess_s']:.2f} s",
+    ]
+    for model, s in peer["ivrom_frame_s"].items():
+        ratio = peer["ratio_ivrom_over_peer"].get(model)
+        lines.append(
+            f"  ivrom {model:12s} min {s['min']:.3f}  median {s['median']:.3f} s   "
+            f"ivrom / {name} {ratio:.2f}"
+        )
     return lines
 
 
 def _child_main(kind: str, params_json: str) -> int:
     params = json.loads(params_json)
-    children = {"paper": _paper_child, "speed": _speed_child, "engines": _engines_child}
+
+    children = {
+        "paper": _paper_child,
+        "speed": _speed_child,
+        "engines": _engines_child,
+        "peers": _peers_child,
+    }
     result = children[kind](params)
     print(json.dumps(result))
     return 0

@@ -4,11 +4,13 @@ assertions: timings are the bench's business, not the tests')."""
 from __future__ import annotations
 
 import json
+import sys
 
 import numpy as np
 import pytest
 
 from experiments.bench import (
+    PEER_MODELS,
     PRESETS,
     _pareto,
     equal_error_time,
@@ -65,6 +67,73 @@ def test_validate_rejects_a_missing_key(tiny_bench):
     broken = {k: v for k, v in data.items() if k != "scaling"}
     with pytest.raises(ValueError, match="scaling"):
         validate_bench_json(broken)
+
+
+def test_tiny_bench_times_its_peers_or_says_why_not(tiny_bench):
+    out, data = tiny_bench
+    peers = json.loads((out / "bench.json").read_text())["peers"]
+    assert set(peers) == {"vtk"}
+    vtk = peers["vtk"]
+    if "skipped" in vtk:
+        reason = vtk["skipped"]
+        assert isinstance(reason, str) and reason.strip() and "\n" not in reason
+        return
+    cfg = PRESETS["tiny"]
+    assert len(vtk["frame_s_all"]) == cfg.paper_views * cfg.repeats
+    assert 0 < vtk["frame_s"]["min"] <= vtk["frame_s"]["median"] <= vtk["frame_s"]["max"]
+    assert vtk["preprocess_s"] > 0 and vtk["threads"] >= 1 and vtk["ivrom_threads"] >= 1
+    assert vtk["workload"]["shape_zyx"] == list(cfg.paper_shape)
+    assert vtk["workload"]["view_directions"] == data["paper_workload"]["view_directions"]
+    for model in PEER_MODELS:
+        s = vtk["ivrom_frame_s"][model]
+        assert len(vtk["ivrom_frame_s_all"][model]) == cfg.paper_views * cfg.repeats
+        assert 0 < s["min"] <= s["median"]
+        assert vtk["ratio_ivrom_over_peer"][model] == pytest.approx(
+            s["median"] / vtk["frame_s"]["median"]
+        )
+        assert vtk["ratio_ivrom_over_peer_min"][model] == pytest.approx(
+            s["min"] / vtk["frame_s"]["min"]
+        )
+    # The same camera sees the same phantom (a loose bound: 16² pixels, edges differ).
+    assert vtk["footprint_iou_view0"] > 0.5
+    assert any(line.startswith("peer vtk") for line in summary_lines(data))
+
+
+def test_a_peer_that_cannot_run_is_skipped_with_its_reason(monkeypatch):
+    import experiments.peers as peers_mod
+    from experiments.bench import peers
+
+    monkeypatch.setattr(peers_mod, "vtk_missing", lambda: "vtk is not installed")
+    assert peers(PRESETS["tiny"]) == {"vtk": {"skipped": "vtk is not installed"}}
+
+
+def test_a_peer_worker_that_dies_or_errs_fails_cleanly(monkeypatch):
+    from experiments.peers import PeerFailed, VtkPeer
+
+    peer = VtkPeer()
+    with pytest.raises(PeerFailed, match="frame before setup"):
+        peer.request({"cmd": "frame", "view": 0})
+    peer.proc.kill()  # as a crash would
+    peer.proc.wait()
+    with pytest.raises(PeerFailed, match=r"could not send|ended"):
+        peer.request({"cmd": "frame", "view": 0})
+    peer.kill()
+    # A worker that exits at once (as one whose OpenGL crashes would) is a skip, not an error.
+    monkeypatch.setattr(VtkPeer, "command", (sys.executable, "-c", "import sys; sys.exit(3)"))
+    from experiments.bench import _peers_child as peers_child
+
+    params = {"shape": [12, 16, 16], "px": 16, "views": 1, "storage": "float16", "repeats": 1}
+    skipped = peers_child(params)["vtk"]["skipped"]
+    assert "exit status 3" in skipped and "\n" not in skipped
+
+
+def test_validate_checks_the_peers(tiny_bench):
+    _, data = tiny_bench
+    validate_bench_json({**data, "peers": {"vtk": {"skipped": "no OpenGL"}}})
+    with pytest.raises(ValueError, match="one-line reason"):
+        validate_bench_json({**data, "peers": {"vtk": {"skipped": ""}}})
+    with pytest.raises(ValueError, match="frame_s"):
+        validate_bench_json({**data, "peers": {"vtk": {"threads": 2}}})
 
 
 def test_equal_error_time_interpolates_and_extrapolates():
