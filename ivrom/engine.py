@@ -22,9 +22,9 @@ import numpy as np
 
 from ivrom.classification import STORAGE, AxisLayout, as_float32, slice_shading
 from ivrom.compositing import SlabModel, ViewTerms, composite, resolve_threads
-from ivrom.fused import LightBuffers, composite_fused, light_volume_fused
+from ivrom.fused import LightBuffers, composite_fused, light_volume_fused, warp_fused
 from ivrom.light import LightPropagator, LightVolume, depth_window, light_volume
-from ivrom.shearwarp import ImagePlane, box_union, bracket, bracket_linear, factorize
+from ivrom.shearwarp import ImagePlane, box_union, bracket, bracket_linear, factorize, warp
 
 if TYPE_CHECKING:
     from ivrom.preparation import Prepared
@@ -76,6 +76,9 @@ class Engine(Protocol):
     ) -> np.ndarray:
         """The intermediate image ``(7, Hi, Wi)`` float32: direct RGB, indirect RGB (per unit
         ``L_g``) and the view's transmittance."""
+
+    def warp(self, inter: np.ndarray, plane: ImagePlane, fac, geometry, view) -> np.ndarray:
+        """The intermediate image ``(C, Hi, Wi)`` on the camera's grid, ``(H, W, C)``."""
 
 
 def _light_settings(scene: Scene) -> dict:
@@ -144,6 +147,9 @@ class NumpyEngine:
             progress=progress,
         )
 
+    def warp(self, inter, plane, fac, geometry, view) -> np.ndarray:
+        return warp(inter, plane, fac, geometry, view, scale=self.m)
+
 
 class FusedEngine:
     """The fused engine (full resolution only; see the module)."""
@@ -203,6 +209,9 @@ class FusedEngine:
             threads=threads,
             progress=progress,
         )
+
+    def warp(self, inter, plane, fac, geometry, view) -> np.ndarray:
+        return warp_fused(inter, plane, fac, geometry, view)
 
 
 def engine_for(scene: Scene) -> Engine:

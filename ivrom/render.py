@@ -41,7 +41,7 @@ from ivrom.phase import cos_scattering_angle, phase_value
 from ivrom.preparation import Prepared, prepare, prepare_refined
 from ivrom.refinement import block_mean
 from ivrom.scene import Scene
-from ivrom.shearwarp import ImagePlane, factorize, sample_positions, slice_axes, warp
+from ivrom.shearwarp import ImagePlane, factorize, sample_positions, slice_axes
 
 __all__ = [
     "MODELS",
@@ -228,13 +228,15 @@ def render(
         threads=resolve_threads(settings.threads),
         progress=progress,
     )
-    return _finish(scene, model, prepared, inter, plane, fac, view, m, light_mode, t0, pre_before)
+    return _finish(
+        scene, model, prepared, inter, plane, fac, view, engine, light_mode, t0, pre_before
+    )
 
 
-def _finish(scene, model, prepared, inter, plane, fac, view, m, light_mode, t0, pre_before):
+def _finish(scene, model, prepared, inter, plane, fac, view, engine, light_mode, t0, pre_before):
     """Warp the intermediate image and scale it by ``L_g = E p(θ)`` (docs/design.md §2)."""
     d_v, d_l = view.d_v, scene.light_direction
-    img = warp(inter[:6], plane, fac, prepared.geometry, view, scale=m)
+    img = engine.warp(inter[:6], plane, fac, prepared.geometry, view)
     l_g = np.asarray(scene.light.irradiance, dtype=np.float32) * np.float32(
         phase_value(scene.phase.type, scene.phase.g, cos_scattering_angle(d_l, d_v))
     )

@@ -34,6 +34,8 @@ __all__ = [
     "slice_axes",
     "slice_bounds",
     "warp",
+    "warp_affine",
+    "warp_coordinates",
 ]
 
 # Margin (pixels) around everything a slice can touch, so window reads never leave a buffer.
@@ -294,6 +296,43 @@ def read_bilinear(
     return bilinear(image[..., b : b + h + (fy != 0.0), a : a + w + (fx != 0.0)], fy, fx)
 
 
+def warp_coordinates(
+    p_xyz: np.ndarray, plane: ImagePlane, fac: Factorization, geometry: VolumeGeometry, scale=1
+) -> np.ndarray:
+    """Where world points ``(..., 3)`` of the camera's image plane land on the intermediate
+    image: ``(2, ...)`` as (row, column), continuous, pixel centres at integers.
+
+    Each camera pixel's ray is intersected with the plane ``k = 0`` of the slice frame; its
+    intercept ``(u, v)`` is the intermediate pixel ``(v + o_j, u + o_i)``. The map is affine
+    (the camera is orthographic), so the camera grid's rows and columns step by constants.
+    """
+    p = fac.to_slice_frame(geometry, p_xyz)
+    s_j, s_i = fac.shear
+    u = p[..., 0] - p[..., 2] * s_i
+    v = p[..., 1] - p[..., 2] * s_j
+    if scale != 1:
+        u = (u + 0.5) / scale - 0.5
+        v = (v + 0.5) / scale - 0.5
+    return np.stack([v + plane.offset[0], u + plane.offset[1]])
+
+
+def warp_affine(plane: ImagePlane, fac: Factorization, geometry: VolumeGeometry, view: View):
+    """:func:`warp_coordinates` of the camera grid as ``(origin, d_col, d_row)``: pixel
+    ``(r, c)`` lands at ``origin + c d_col + r d_row`` (each (2,), row then column)."""
+    px = view.pixel_size
+    u0 = (0.5 - 0.5 * view.width) * px
+    v0 = (0.5 * view.height - 0.5) * px
+    corners = np.array(
+        [
+            u0 * view.right + v0 * view.up,
+            (u0 + px) * view.right + v0 * view.up,
+            u0 * view.right + (v0 - px) * view.up,
+        ]
+    )
+    c = warp_coordinates(corners, plane, fac, geometry)
+    return c[:, 0], c[:, 1] - c[:, 0], c[:, 2] - c[:, 0]
+
+
 def warp(
     intermediate: np.ndarray,
     plane: ImagePlane,
@@ -302,10 +341,8 @@ def warp(
     view: View,
     scale: int = 1,
 ) -> np.ndarray:
-    """Warp the intermediate image onto the camera's pixel grid (bilinear, black outside).
-
-    Each camera pixel's ray is intersected with the plane ``k = 0`` of the slice frame; its
-    intercept ``(u, v)`` is the intermediate pixel ``(v + o_j, u + o_i)``: a 2-D affine map.
+    """Warp the intermediate image onto the camera's pixel grid (bilinear, black outside), at
+    :func:`warp_coordinates` of the pixel centres.
 
     Parameters
     ----------
@@ -320,14 +357,7 @@ def warp(
     -------
     ndarray, shape (H, W, C), float32
     """
-    p = fac.to_slice_frame(geometry, view.pixel_centres())
-    s_j, s_i = fac.shear
-    u = p[..., 0] - p[..., 2] * s_i
-    v = p[..., 1] - p[..., 2] * s_j
-    if scale != 1:
-        u = (u + 0.5) / scale - 0.5
-        v = (v + 0.5) / scale - 0.5
-    coords = np.stack([v + plane.offset[0], u + plane.offset[1]])
+    coords = warp_coordinates(view.pixel_centres(), plane, fac, geometry, scale)
     out = np.empty((view.height, view.width, intermediate.shape[0]), dtype=np.float32)
     for ch in range(intermediate.shape[0]):
         out[..., ch] = ndimage.map_coordinates(

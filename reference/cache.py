@@ -16,13 +16,13 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from ivrom.errors import InputError
 from ivrom.scene import Scene
+from ivrom.user_cache import user_cache_dir
 from reference.estimators import (
     FORMAT_VERSION,
     ReferenceResult,
@@ -43,15 +43,14 @@ __all__ = [
     "reference_cached",
 ]
 
-_ENV = "IVROM_CACHE"
 _SUBDIR = "reference"
 _PROBE_FILE = "variant-probe.json"
 
 
 def default_cache_dir() -> Path:
-    """``$IVROM_CACHE`` if set, else ``~/.cache/ivrom``."""
-    env = os.environ.get(_ENV)
-    return Path(env).expanduser() if env else Path.home() / ".cache" / "ivrom"
+    """``$IVROM_CACHE`` if set, else ``~/.cache/ivrom``
+    (:func:`ivrom.user_cache.user_cache_dir`)."""
+    return user_cache_dir()
 
 
 def _versions() -> dict[str, str]:

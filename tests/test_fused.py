@@ -192,3 +192,29 @@ def test_engines_agree_on_volumes_that_fill_their_box(scene, light, model):
         out[engine] = render(s, model).image
     peak = float(np.abs(out["numpy"]).max())
     np.testing.assert_allclose(out["fused"], out["numpy"], rtol=0, atol=RTOL * peak)
+
+
+@pytest.mark.parametrize(
+    "direction", [[0.1, 0.2, -1.0], [-1.0, 0.3, 0.2], [0.5, -1.0, 0.4], [0.0, 0.0, 1.0]]
+)
+def test_compiled_warp_is_the_numpy_warp(direction):
+    """The fused engine's warp against :func:`ivrom.shearwarp.warp` (``map_coordinates``) on
+    a random intermediate image, including pixels at and beyond its edges: both interpolate in
+    float64 from float32 data, so they agree to float32 rounding."""
+    from ivrom.fused import warp_fused
+    from ivrom.shearwarp import ImagePlane, factorize, sample_positions, warp
+
+    scene = load_scene(
+        "phantom",
+        ["volume.shape=[20, 24, 28]", "camera.width=37", "camera.height=29"],
+    ).with_overrides([f"camera.direction={direction}"])
+    prepared = prepare(scene)
+    view = scene.view(prepared.geometry)
+    fac = factorize(prepared.geometry, view.d_v)
+    nk, nj, ni = fac.shape
+    kappa, _ = sample_positions(nk, 1.0)
+    plane = ImagePlane.covering(fac.shear, nj, ni, kappa)
+    inter = np.random.default_rng(4).random((6, *plane.size), dtype=np.float32)
+    ref = warp(inter, plane, fac, prepared.geometry, view)
+    got = warp_fused(inter, plane, fac, prepared.geometry, view)
+    np.testing.assert_allclose(got, ref, rtol=1e-6, atol=1e-7)

@@ -18,13 +18,22 @@ Modules, one per concept:
   tested against :mod:`ivrom.equations`;
 - :mod:`~ivrom.fused.volume`: the per-axis volume layout and its preprocessing;
 - :mod:`~ivrom.fused.light`: the interleaved light buffer and the light volume;
-- :mod:`~ivrom.fused.slab`: compositing a view's slabs.
+- :mod:`~ivrom.fused.slab`: compositing a view's slabs;
+- :mod:`~ivrom.fused.warp`: the warp onto the camera's grid;
+- :mod:`~ivrom.fused.kernel_cache`: where the compiled kernels are cached (the user's cache
+  folder, keyed by the sources' content, so a fresh clone does not compile them again).
 """
 
-from ivrom.fused.fastmath import set_threads
-from ivrom.fused.light import LightBuffers, light_volume_fused
-from ivrom.fused.slab import composite_fused
-from ivrom.fused.volume import AxisVolume, axis_volume, gradient_peak, pad_layout
+# The kernel cache's locator first: every kernel below is compiled (or loaded) through it.
+from ivrom.fused.kernel_cache import install
+
+install()
+
+from ivrom.fused.fastmath import set_threads  # noqa: E402
+from ivrom.fused.light import LightBuffers, light_volume_fused  # noqa: E402
+from ivrom.fused.slab import composite_fused  # noqa: E402
+from ivrom.fused.volume import AxisVolume, axis_volume, gradient_peak, pad_layout  # noqa: E402
+from ivrom.fused.warp import warp_fused  # noqa: E402
 
 __all__ = [
     "AxisVolume",
@@ -35,4 +44,5 @@ __all__ = [
     "light_volume_fused",
     "pad_layout",
     "set_threads",
+    "warp_fused",
 ]

@@ -298,9 +298,10 @@ def _indirect_weight(R, S, sl, V, L, b, p_lo, rr, q0, n):
 
 
 @njit(cache=True, inline="always", error_model="numpy")
-def _composite_row(out, S, R, row_cols, sl, V, L, b, rr, c_lo):
-    """Composite pixel row ``b`` (tile row ``rr``, scratch columns from ``c_lo``)."""
-    p_lo, p_hi = sl.a_lo, sl.a_hi
+def _composite_row(out, S, R, row_cols, sl, V, L, b, rr, c_lo, alive):
+    """Composite pixel row ``b`` (tile row ``rr``, scratch columns from ``c_lo``) over its rays
+    still open (``alive[b]``), and trim the closed ones from the ends of that span."""
+    p_lo, p_hi = max(sl.a_lo, alive[b, 0]), min(sl.a_hi, alive[b, 1])
     if V.use_rows:
         s_lo, s_hi = _row_span(row_cols, sl, b + sl.y0, b + sl.y0 + 1, V.nj)
         if s_hi < 0:
@@ -341,44 +342,62 @@ def _composite_row(out, S, R, row_cols, sl, V, L, b, rr, c_lo):
     for m in range(n):
         t_new = tvs[m] * trans[m]
         tv_row[m] = t_new if t_new >= TINY else np.float32(0.0)
+    if V.et > 0:
+        # Lacroute's opaque runs at the ends of the row: a ray below the threshold receives
+        # nothing any more (its transmittance only falls), so its pixel is never read again.
+        row = out[6, b]
+        lo, hi = alive[b, 0], alive[b, 1]
+        while lo < hi and row[lo] < V.et:
+            lo += 1
+        while hi > lo and row[hi - 1] < V.et:
+            hi -= 1
+        alive[b, 0], alive[b, 1] = lo, hi
 
 
-@njit(cache=True, inline="always", error_model="numpy")
-def _composite_tile(out, va, row_cols, sl, X, TA, V, L, S, R, t):
-    """Composite tile ``t`` of the slab's pixel rows with one worker's scratch ``S``, ``R``."""
+@njit(cache=True, error_model="numpy")
+def _composite_tile(out, va, row_cols, sl, X, TA, V, L, S, R, t, alive):
+    """Composite tile ``t`` of the slab's pixel rows with one worker's scratch ``S``, ``R``;
+    a tile whose rays are all closed is skipped before it is classified."""
     nj = V.nj
     b_lo = sl.lo + t * TILE
     b_hi = min(b_lo + TILE, sl.hi)
+    p_min, p_max = 1 << 30, -1
+    for b in range(b_lo, b_hi):
+        if alive[b, 0] < alive[b, 1]:
+            p_min = min(p_min, alive[b, 0])
+            p_max = max(p_max, alive[b, 1])
+    if p_max < 0:
+        return
     # Voxel rows b + y0 and b + y0 + 1 (unpadded) for the tile's pixel rows.
     j_base = b_lo + sl.y0
     nrows = b_hi - b_lo + 1
     # Pixel a reads voxel columns a + x0 and a + x0 + 1: c_lo..c_hi inclusive.
-    c_lo, c_hi = sl.a_lo + sl.x0, sl.a_hi + sl.x0
+    c_lo, c_hi = max(sl.a_lo, p_min) + sl.x0, min(sl.a_hi, p_max) + sl.x0
     if V.use_rows:
         s_lo, s_hi = _row_span(row_cols, sl, j_base, j_base + nrows - 1, nj)
         if s_hi < 0:
             return
         c_lo, c_hi = max(c_lo, s_lo - 1), min(c_hi, s_hi + 1)
-        if c_lo >= c_hi:
-            return
+    if c_lo >= c_hi:
+        return
     _classify_tile(S, R, va, sl, X, TA, V, L, j_base, nrows, c_lo, c_hi - c_lo + 1)
     for b in range(b_lo, b_hi):
-        _composite_row(out, S, R, row_cols, sl, V, L, b, b - b_lo, c_lo)
+        _composite_row(out, S, R, row_cols, sl, V, L, b, b - b_lo, c_lo, alive)
 
 
 @njit(parallel=True, cache=True, error_model="numpy")
-def _composite_slab(out, va, row_cols, sl, X, TA, V, L, scratch, rows):
+def _composite_slab(out, va, row_cols, sl, X, TA, V, L, scratch, rows, alive):
     """Composite one slab into ``out`` (7, Hi, Wi): Li et al. 2008, eqs. (16)–(20).
 
     ``scratch`` (workers, 9, TILE + 1, cols) and ``rows`` (workers, 10, cols) are each worker's
     buffers, ``cols ≥ ni + 4``; one worker per thread takes tiles round-robin (allocating per
-    tile costs page faults).
+    tile costs page faults). ``alive`` (Hi, 2): per pixel row, the span of rays still open.
     """
     n_tiles = (sl.hi - sl.lo + TILE - 1) // TILE
     n_workers = scratch.shape[0]
     for wkr in prange(n_workers):
         for t in range(wkr, n_tiles, n_workers):
-            _composite_tile(out, va, row_cols, sl, X, TA, V, L, scratch[wkr], rows[wkr], t)
+            _composite_tile(out, va, row_cols, sl, X, TA, V, L, scratch[wkr], rows[wkr], t, alive)
 
 
 def _light_arg(arr):
@@ -527,6 +546,8 @@ def composite_fused(
     workers = numba.get_num_threads()
     scratch = np.empty((workers, 9, TILE + 1, ni + 4), dtype=np.float32)
     rows = np.empty((workers, 10, ni + 4), dtype=np.float32)
+    alive = np.zeros((plane.size[0], 2), dtype=np.int64)
+    alive[:, 1] = plane.size[1]
     with LOCK:
         for q in tqdm(order, desc="slices", disable=not progress, leave=False):
             kq = float(kappa[q])
@@ -543,7 +564,7 @@ def composite_fused(
             if light == _LIGHT_VOLUME and V.shadow != 0:
                 sl = sl._replace(**_faces(kq, model.h, nk, plane, terms.flip))
             L = _light_args(buffers, light_plane, vol, X, sl, box, kq, c_v, LD, LI)
-            _composite_slab(out, vol.v, vol.row_cols, sl, X, TA, V, L, scratch, rows)
+            _composite_slab(out, vol.v, vol.row_cols, sl, X, TA, V, L, scratch, rows, alive)
             if buffers is not None:
                 buffers.end()
     return out

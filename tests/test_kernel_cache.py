@@ -1,0 +1,51 @@
+"""Where the fused engine's compiled kernels are cached (:mod:`ivrom.fused.kernel_cache`)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+
+import pytest
+from numba.core import config
+
+from ivrom.fused import kernel_cache
+from ivrom.fused.slab import _composite_slab
+from ivrom.fused.terms import shading_at
+from ivrom.user_cache import user_cache_dir
+
+
+@pytest.mark.skipif(bool(config.CACHE_DIR), reason="NUMBA_CACHE_DIR chooses numba's own locator")
+def test_kernels_are_cached_in_the_user_cache_by_content():
+    for fn in (_composite_slab, shading_at):
+        locator = fn._cache._impl.locator
+        assert isinstance(locator, kernel_cache.KernelCacheLocator)
+        assert locator.get_cache_path().startswith(str(user_cache_dir() / "numba"))
+        # The path holds no trace of this clone's location: another clone finds the same entries.
+        assert os.path.dirname(os.path.abspath(kernel_cache.__file__)) not in (
+            locator.get_cache_path()
+        )
+        assert locator.get_source_stamp() == kernel_cache.sources_digest()
+
+
+def test_the_stamp_covers_every_source(tmp_path):
+    copies = []
+    for src in kernel_cache.SOURCES:
+        dst = tmp_path / src.parent.name / src.name
+        dst.parent.mkdir(exist_ok=True)
+        shutil.copy(src, dst)
+        copies.append(dst)
+    copies = tuple(copies)
+    before = kernel_cache.sources_digest(copies)
+    assert before == kernel_cache.sources_digest(kernel_cache.SOURCES)
+    for path in copies:
+        text = path.read_text()
+        path.write_text(text + "\n")
+        assert kernel_cache.sources_digest(copies) != before, path.name
+        path.write_text(text)
+        assert kernel_cache.sources_digest(copies) == before
+
+
+def test_the_stamp_covers_the_light_constants():
+    names = {p.name for p in kernel_cache.SOURCES}
+    # Module-level constants are frozen into compiled code: light.py's MAX_DEPTH is one.
+    assert {"light.py", "slab.py", "fastmath.py", "terms.py", "transfer.py"} <= names
