@@ -10,7 +10,7 @@ Fitted (all existing scene keys, so the result is an ordinary scene TOML):
 | key                        | range         | scale  | what it does                            |
 |----------------------------|---------------|--------|-----------------------------------------|
 | ``ivrom.w_direct``         | 0 … 16        | log1p  | factor on ``w_D ∝ |∇v|`` (eq. 10)       |
-| ``ivrom.w_indirect``       | 0 … 16        | log1p  | factor on ``w_I ∝ v`` (eq. 14)          |
+| ``ivrom.w_indirect``       | 0 … 16        | log1p  | factor on ``w_I ∝ v`` (eq. 12)          |
 | ``transfer.sigma_i_ratio`` | 0 … 4         | linear | ``σ_i / σ_t``, the indirect attenuation |
 | ``ivrom.specular_exponent``| 1 … 1024      | log    | ``n`` of eq. (8)                        |
 | ``ivrom.indirect_post``    | true, false   |        | eq. (20) with or without ``I_post``     |

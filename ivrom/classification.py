@@ -25,6 +25,7 @@ __all__ = [
     "build_layout",
     "classify",
     "gradient",
+    "indirect_weight",
     "power",
     "slice_shading",
     "transfer_table",
@@ -87,6 +88,16 @@ def gradient(v: np.ndarray, spacing_zyx: tuple[float, float, float]) -> np.ndarr
         for a, g in zip(axes, grads, strict=True):
             comps[2 - a] = g.astype(np.float32)
     return np.stack(comps, axis=-1)
+
+
+def indirect_weight(v: np.ndarray, v_lo: float, v_scale: float) -> np.ndarray:
+    """``w_I = clip((v − v_lo) · v_scale, 0, 1)``, float32: the weight of Li et al. 2008,
+    eq. (12)'s indirect source ``S_I = w_I R p_I``; reference
+    :func:`ivrom.equations.indirect_weight` (``v_scale = w_indirect / v_span``)."""
+    w = np.subtract(v, np.float32(v_lo), dtype=np.float32)
+    w *= np.float32(v_scale)
+    np.clip(w, 0.0, 1.0, out=w)
+    return w
 
 
 def as_float32(a: np.ndarray, *, signed: bool = True) -> np.ndarray:
@@ -296,7 +307,8 @@ def transfer_table(transfer: Transfer) -> TransferTable:
 
 def evaluate_transfer(table: TransferTable, v: np.ndarray) -> np.ndarray:
     """σ_t and albedo at the values ``v`` (any shape): ``(*v.shape, 4)`` float32, the
-    piecewise-linear function clamped at its end points, as :func:`classify` computes it."""
+    piecewise-linear function clamped at its end points, as :func:`classify` computes it
+    (reference :func:`ivrom.equations.transfer`)."""
     nb, n_ch = table.base.shape
     hi = table.lo + nb * table.step
     t = np.clip(v, np.float32(table.lo), np.float32(hi), dtype=np.float32).reshape(-1)

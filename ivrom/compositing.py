@@ -35,7 +35,10 @@ __all__ = [
     "SliceSource",
     "ViewTerms",
     "composite",
+    "indirect_alpha",
+    "paper_emission",
     "resolve_threads",
+    "segment_opacity",
     "shadow_factor",
 ]
 
@@ -100,7 +103,7 @@ class ViewTerms:
     indirect : tuple or None
         ``(v_lo, scale)``: ``w_I = clip((v − v_lo) · scale, 0, 1)``; ``None``: no indirect term.
     light : dict or None
-        Padded light-volume channels in the view's layout (``direct``, ``indirect``), or
+        Padded light-volume channels in the view's layout (``depth``, ``indirect``), or
         ``None`` (interleaved buffer, or no light).
     lit : bool
         The direct term is lit (shadowed).
@@ -120,11 +123,13 @@ class ViewTerms:
 def shadow_factor(tau_v: np.ndarray, rho: float, from_behind: bool) -> np.ndarray:
     """Emission of a homogeneous slab lit by its entering light, per unit ``a L_g I_pre``.
 
-    docs/design.md §2: with view and light optical depths ``τ_v`` and ``τ_l = ρ τ_v`` through the
-    slab, integrating the light's attenuation inside it gives, for a light on the viewer's side,
+    Li et al. 2008, eq. (16), read exactly (docs/design.md §2; reference
+    :func:`ivrom.equations.slab_emission`): with view and light optical depths ``τ_v`` and
+    ``τ_l = ρ τ_v`` through the slab, integrating the light's attenuation inside it gives, for a
+    light on the viewer's side,
     ``(1 − e^{−(τ_v + τ_l)}) τ_v / (τ_v + τ_l)`` and, for a light entering from the back,
     ``τ_v (e^{−τ_l} − e^{−τ_v}) / (τ_v − τ_l)``. Both are exact for piecewise-constant media;
-    the paper's eq. (16) uses ``α_v = 1 − e^{−τ_v}`` instead.
+    the printed form uses ``α_v = 1 − e^{−τ_v}`` instead.
 
     Parameters
     ----------
@@ -224,7 +229,7 @@ def composite(
         The view's intermediate image.
     light, light_plane : optional
         The interleaved light buffer and its plane; ``None`` when the light comes from a light
-        volume (channels ``light_direct``, ``light_indirect``) or is not needed.
+        volume (``source.light_depth`` and the channel ``light_indirect``) or is not needed.
     threads : int
         Worker threads (≥ 1); the row bands are as many, and the image is the same for any count.
     direct : bool
@@ -373,51 +378,65 @@ def _colours(ch: dict[str, np.ndarray], direct: bool) -> dict[str, np.ndarray]:
 
 def _emit(vals, win, st: _Slab, out, model: SlabModel, light) -> None:
     """Eqs. (16)–(20) on one window: emission, the light it receives, and the view's
-    attenuation, with in-place ufuncs."""
+    attenuation."""
     lo, hi, a_lo, a_hi = win
     rows, cols = slice(lo, hi), slice(a_lo, a_hi)
     size = (hi - lo, a_hi - a_lo)
     origin = (lo, a_lo)
-    neg_tau = np.multiply(vals["sigma"], np.float32(-model.ds_v), dtype=np.float32)
+    tau = np.multiply(vals["sigma"], np.float32(model.ds_v), dtype=np.float32)
     tv = out[6, rows, cols]
     behind = model.from_behind
-    trans = np.exp(neg_tau)
+    alpha, trans = segment_opacity(tau)
     col = vals.get("direct")
     if col is not None:
-        # weight · (−1) / scale: expm1 gives −α, kept negative until one scalar multiply.
         if model.shadow == "none":
-            weight, scale = np.expm1(neg_tau), -1.0
+            weight = alpha
         elif light is not None:
-            i_pre = light.direct(st.rel, origin, size)
             if model.shadow == "exact":
-                weight = shadow_factor(-neg_tau, model.rho, behind).astype(np.float32)
-                scale = 1.0
+                weight = shadow_factor(tau, model.rho, behind).astype(np.float32)
+                weight *= light.direct(st.rel, origin, size)
             else:
-                # Li et al. 2008, eq. (16) as printed: the slab lit by the light before it.
-                weight, scale = np.expm1(neg_tau), -1.0
-            weight *= i_pre
+                weight = paper_emission(alpha, light.depth(st.rel, origin, size))
         else:
             tau_f, tau_b = vals["light_depth"]
             if model.shadow == "exact":
-                weight = in_slab_emission(-neg_tau, tau_f, tau_b)
-                scale = 1.0
+                weight = in_slab_emission(tau, tau_f, tau_b)
             else:
-                # Li et al. 2008, eq. (16) as printed: the slab lit by the light at its front.
-                weight = np.expm1(neg_tau)
-                weight *= np.exp(-np.maximum(tau_f, np.float32(0.0)))
-                scale = -1.0
-        weight *= np.float32(scale)
+                weight = paper_emission(alpha, tau_f)
         _accumulate(out[0:3], rows, cols, col, weight, tv, trans, behind)
     col = vals.get("indirect")
     if col is not None:
         p = light.indirect(st.rel, origin, size) if light is not None else vals["light_indirect"]
-        # Li et al. 2008, eq. (20): α_now^I C_now^I (1 − O_pre^D) I_post^I I_a^I.
-        alpha_i = np.multiply(neg_tau, np.float32(model.sigma_i_ratio))
-        np.expm1(alpha_i, out=alpha_i)
-        alpha_i *= p
-        np.negative(alpha_i, out=alpha_i)
-        _accumulate(out[3:6], rows, cols, col, alpha_i, tv, trans, behind)
+        weight = indirect_alpha(tau, model.sigma_i_ratio)
+        weight *= p
+        _accumulate(out[3:6], rows, cols, col, weight, tv, trans, behind)
     tv *= trans
+
+
+def segment_opacity(tau: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(α, T)`` of segments of optical depth ``tau``: Li et al. 2008, eq. (15),
+    ``T = e^{−τ}``, ``α = 1 − T`` (from ``expm1``, accurate for small τ); reference
+    :func:`ivrom.equations.opacity`. float32 in, float32 out."""
+    alpha = np.expm1(-tau)
+    np.negative(alpha, out=alpha)
+    return alpha, np.exp(-tau)
+
+
+def paper_emission(alpha: np.ndarray, tau_light: np.ndarray) -> np.ndarray:
+    """Eq. (16) as printed, ``α_now^D I_pre^D`` with ``I_pre = e^{−τ_light}`` the light before
+    the slab (Li et al. 2008, eq. 16; ``ivrom.shadow = "paper"``); reference
+    :func:`ivrom.equations.slab_emission_paper`."""
+    return alpha * np.exp(-np.maximum(tau_light, np.float32(0.0)))
+
+
+def indirect_alpha(tau: np.ndarray, sigma_i_ratio: float) -> np.ndarray:
+    """``α_now^I = 1 − e^{−(σ_i/σ_t) τ}``, Li et al. 2008, eq. (20)'s opacity of the slab for
+    the indirect term (``α_now^I C_now^I (1 − O_pre^D) I_post^I I_a^I``); reference
+    :func:`ivrom.equations.indirect_emission`."""
+    a = np.multiply(tau, np.float32(-sigma_i_ratio), dtype=np.float32)
+    np.expm1(a, out=a)
+    np.negative(a, out=a)
+    return a
 
 
 def _accumulate(acc, rows, cols, colour, weight, tv, trans, behind: bool) -> None:

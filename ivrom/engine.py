@@ -1,12 +1,12 @@
 """The engine seam: what :func:`ivrom.render.render` asks of an engine, and the two engines.
 
 ``render`` runs one pipeline for every view (factorize → light → terms → composite → warp);
-the engine supplies only the per-axis volume it composites from, the light buffer, the light
-volume's sweep and the composite itself:
+the engine supplies only the per-axis volume it composites from (and its gradient's scale), the
+light buffer, the light volume's sweep, the composite itself and the warp:
 
 - :class:`NumpyEngine` (``ivrom.engine = "numpy"``): whole-window array passes
   (:mod:`ivrom.compositing`) over classified layouts (:mod:`ivrom.classification`), light in
-  :mod:`ivrom.light`; the readable reference, and the only one that composites at a reduced
+  :mod:`ivrom.light`; the readable engine, and the only one that composites at a reduced
   intermediate resolution (``ivrom.intermediate_scale < 1``) or from a refined volume;
 - :class:`FusedEngine` (``"fused"``, the default): compiled loops (:mod:`ivrom.fused`) that
   classify from the scalar values as they go.
@@ -20,7 +20,13 @@ from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
-from ivrom.classification import STORAGE, AxisLayout, as_float32, slice_shading
+from ivrom.classification import (
+    STORAGE,
+    AxisLayout,
+    as_float32,
+    indirect_weight,
+    slice_shading,
+)
 from ivrom.compositing import SlabModel, ViewTerms, composite, resolve_threads
 from ivrom.fused import LightBuffers, composite_fused, light_volume_fused, warp_fused
 from ivrom.light import LightPropagator, LightVolume, depth_window, light_volume
@@ -270,11 +276,7 @@ class LayoutSource:
             out["shade"] = slice_shading(L.grad[k, :, rows, cols], c, to_light, to_viewer, n)
         if self.terms.indirect is not None:
             lo, scale = self.terms.indirect
-            # Li et al. 2008, eq. (12)'s weight w_I, the NumPy engine's one implementation.
-            w = np.subtract(_clamped(L.v[k], rows, cols), np.float32(lo), dtype=np.float32)
-            w *= np.float32(scale)
-            np.clip(w, 0.0, 1.0, out=w)
-            out["w_i"] = w
+            out["w_i"] = indirect_weight(_clamped(L.v[k], rows, cols), lo, scale)
         if self.terms.light is not None and self.terms.indirect is not None:
             li = self.terms.light["indirect"][k, rows, cols]
             out["light_indirect"] = as_float32(li, signed=False)

@@ -152,7 +152,7 @@ def indirect_weight(v: np.ndarray, v_lo: float, v_span: float, w_indirect: float
 
 def slab_emission(tau_v: np.ndarray, rho: float, from_behind: bool) -> np.ndarray:
     """Emission of a homogeneous slab per unit ``albedo · L_g · e^{−τ_light}`` at its lit face,
-    the light attenuated inside the slab: the exact form of eq. (16)'s ``α_now^D I_pre^D``.
+    the light attenuated inside the slab, in place of ``α_now^D I_pre^D``.
 
     Li et al. 2008, eq. (16), read exactly (docs/design.md §2): with the view's optical depth
     ``τ_v`` and the light's ``ρ τ_v`` through the slab, a light on the viewer's side gives
@@ -177,14 +177,14 @@ def slab_emission(tau_v: np.ndarray, rho: float, from_behind: bool) -> np.ndarra
 
 
 def slab_emission_paper(tau_v: np.ndarray, tau_light: np.ndarray) -> np.ndarray:
-    """Eq. (16) as printed (``ivrom.shadow = "paper"``): ``α_now^D I_pre^D`` with ``α = 1 −
-    e^{−τ_v}`` and ``I_pre = e^{−τ_light}``, the light before the slab (Li et al. 2008, eq. 16)."""
+    """Li et al. 2008, eq. (16) as printed (``ivrom.shadow = "paper"``): ``α_now^D I_pre^D``
+    with ``α = 1 − e^{−τ_v}`` and ``I_pre = e^{−τ_light}``, the light before the slab."""
     return -np.expm1(-np.asarray(tau_v, np.float64)) * np.exp(-np.asarray(tau_light, np.float64))
 
 
 def in_slab_emission(tau_v: np.ndarray, tau_front: np.ndarray, tau_back: np.ndarray) -> np.ndarray:
-    """Eq. (16)'s ``α_now^D I_pre^D`` from a light volume: the light's optical depth known at the
-    slab's front and back faces, linear in between (docs/design.md §2).
+    """Li et al. 2008, eq. (16), read exactly from a light volume: the light's optical depth
+    known at the slab's front and back faces, linear in between (docs/design.md §2).
 
     With ``x = τ_v + τ_back − τ_front`` (both depths clamped at 0), the slab emits
     ``e^{−τ_front} τ_v (1 − e^{−x}) / x`` per unit albedo and ``L_g`` (``→ e^{−τ_front} τ_v`` as
@@ -216,7 +216,8 @@ def indirect_light(i_pre: np.ndarray, tau_i: np.ndarray) -> np.ndarray:
 
 
 def six_mean(i_next: np.ndarray, i_cur: np.ndarray) -> np.ndarray:
-    """``I_a^I``: the mean of six values of the indirect buffer (Li et al. 2008, §4 (3)): the next
+    """``I_a^I``: the mean of six values of the indirect buffer (Li et al. 2008, eq. (20), as
+    §4 (3) defines it): the next
     slice's buffer at the pixel, the current one at the pixel and at its four neighbours (edges
     repeated).
 

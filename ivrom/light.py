@@ -129,7 +129,8 @@ class LightPropagator:
         return np.exp(-read_bilinear(self.D, c, origin, size))
 
     def indirect(self, c: tuple[float, float], origin: tuple[int, int], size: tuple[int, int]):
-        """Eq. (20)'s light factor, ``I_post · I_a`` (or ``I_a``), read like :meth:`direct`."""
+        """Li et al. 2008, eq. (20)'s light factor, ``I_post · I_a`` (or ``I_a``), read like
+        :meth:`direct`."""
         y0 = origin[0] + int(np.floor(c[0]))
         x0 = origin[1] + int(np.floor(c[1]))
         h, w = size[0] + 1, size[1] + 1
@@ -312,7 +313,9 @@ def depth_window(
 
 def in_slab_emission(tau_v: np.ndarray, tau_front: np.ndarray, tau_back: np.ndarray) -> np.ndarray:
     """Emission of a homogeneous slab per unit ``a L_g``, the light decaying exponentially inside
-    it from ``e^{−τ_f}`` at its front to ``e^{−τ_b}`` at its back: docs/design.md §2.
+    it from ``e^{−τ_f}`` at its front to ``e^{−τ_b}`` at its back: Li et al. 2008, eq. (16), read
+    exactly from a light volume (docs/design.md §2; reference
+    :func:`ivrom.equations.in_slab_emission`).
 
     ``∫₀^Δs σ e^{−σs} e^{−τ_f − Δτ s/Δs} ds = e^{−τ_f} τ_v (1 − e^{−(τ_v + Δτ)}) / (τ_v + Δτ)``
     with ``Δτ = τ_b − τ_f`` (negative for light entering from behind). Exact for

@@ -15,8 +15,8 @@ and comparable with Mitsuba's.
 ``render`` runs one pipeline for every engine: factorize the view, prepare the light (the
 interleaved buffer or a light volume), set the view's terms, composite the slabs, warp. The
 engine (:mod:`ivrom.engine`: ``fused`` or ``numpy``, ``ivrom.engine``) supplies the per-axis
-volume, the light buffer, the light volume's sweep and the composite; the two give the same
-image to float32 rounding.
+volume, the light buffer, the light volume's sweep, the composite and the warp; the two give
+the same image to float32 rounding.
 """
 
 from __future__ import annotations
@@ -376,7 +376,8 @@ def _light_key(scene: Scene, engine: Engine, indirect: bool) -> tuple:
 def _light_layout(
     prepared: Prepared, scene: Scene, engine: Engine, axis: int, fast: FastPaths, indirect: bool
 ) -> dict:
-    """The light volume's channels laid out like the view's :class:`AxisLayout` (padded, edge
+    """The light volume's channels laid out like the view's
+    :class:`~ivrom.classification.AxisLayout` (padded, edge
     values repeated into the pad, block means at ``1/m`` resolution).
 
     Once laid out, the sweep's own arrays are dropped (they are as large as the layout): a view
@@ -417,7 +418,8 @@ def _depth_layout(t: np.ndarray, dtype) -> np.ndarray:
     """The light volume's optical depth to the light ``[k, j, i]``, padded by one voxel on every
     side of ``j`` and ``i`` by linear extrapolation.
 
-    The view reads the depth at the front and the back of each slab (:func:`light_depth`), which
+    The view reads the depth at the front and the back of each slab
+    (:meth:`ivrom.engine.LayoutSource.light_depth`, the fused engine's ``_depth_row``), which
     lie between voxel centres and, at the box's faces, beyond the outermost ones: the optical
     depth is linear in a homogeneous region, so interpolating and extrapolating it linearly is
     exact there, where interpolating ``T`` itself is not (docs/design.md §3).

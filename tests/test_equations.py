@@ -14,7 +14,8 @@ from numba import njit
 
 from ivrom import equations as eq
 from ivrom.classification import classify, evaluate_transfer, slice_shading, transfer_table
-from ivrom.compositing import shadow_factor
+from ivrom.classification import indirect_weight as numpy_indirect_weight
+from ivrom.compositing import indirect_alpha, paper_emission, segment_opacity, shadow_factor
 from ivrom.fused import terms as ft
 from ivrom.fused.transfer import table_args, transfer_at
 from ivrom.light import in_slab_emission, six_mean
@@ -128,9 +129,12 @@ def _opacity(neg_tau):
     return T, a
 
 
-def test_opacity_eq15_fused():
-    T, a = _opacity(_f32(-TAU))
+def test_opacity_eq15():
     a_ref, T_ref = eq.opacity(_f32(TAU))
+    T, a = _opacity(_f32(-TAU))
+    np.testing.assert_allclose(a, a_ref, rtol=F32, atol=0)
+    np.testing.assert_allclose(T, T_ref, rtol=F32, atol=1e-30)
+    a, T = segment_opacity(_f32(TAU))
     np.testing.assert_allclose(a, a_ref, rtol=F32, atol=0)
     np.testing.assert_allclose(T, T_ref, rtol=F32, atol=1e-30)
 
@@ -220,6 +224,8 @@ def test_indirect_weight_eq12(w_indirect):
     ref = eq.indirect_weight(v, v_lo, span, w_indirect)
     got = _w_i(_f32(v), _term_args(v_lo=v_lo, v_scale=w_indirect / span))
     np.testing.assert_allclose(got, ref, rtol=F32, atol=F32)
+    got = numpy_indirect_weight(_f32(v), v_lo, w_indirect / span)
+    np.testing.assert_allclose(got, ref, rtol=F32, atol=F32)
 
 
 # -- eq. (16) ---------------------------------------------------------------------------------
@@ -278,6 +284,24 @@ def test_indirect_alpha_eq20(ratio):
     ref = eq.indirect_emission(TAU, ratio, 1.0, 1.0, post=False)
     got = _map1(ft.indirect_alpha_at, _f32(-TAU), np.float32(ratio))
     np.testing.assert_allclose(got, ref, rtol=F32, atol=1e-30)
+    np.testing.assert_allclose(indirect_alpha(_f32(TAU), ratio), ref, rtol=F32, atol=1e-30)
+
+
+def test_paper_emission_eq16_as_printed():
+    tau_l = np.concatenate([[-0.3, 0.0], RNG.uniform(0, 30, TAU.size - 2)])
+    ref = eq.slab_emission_paper(TAU, tau_l)
+    alpha, _ = segment_opacity(_f32(TAU))
+    np.testing.assert_allclose(paper_emission(alpha, _f32(tau_l)), ref, rtol=4 * F32, atol=0)
+    np.testing.assert_allclose(_paper_fused(_f32(-TAU), _f32(tau_l)), ref, rtol=4 * F32, atol=0)
+
+
+@njit
+def _paper_fused(neg_tau, tau_l):
+    out = np.empty(neg_tau.size, np.float32)
+    for i in range(neg_tau.size):
+        _, alpha = ft.opacity_at(neg_tau[i])
+        out[i] = ft.slab_emission_paper_at(alpha, tau_l[i])
+    return out
 
 
 @pytest.mark.parametrize("engine", ["numpy", "fused"])
@@ -301,6 +325,9 @@ def test_light_buffers_eq19_eq20(engine, post):
     sigma, ds_l, ratio = 0.8, 1.3, 0.4
     eng = FusedEngine() if engine == "fused" else NumpyEngine()
     buf = eng.light_buffer(plane, ds_l, ratio, True, post)
+    # The indirect light before the slab varies from pixel to pixel, so I_a's six values differ.
+    i_pre = np.random.default_rng(5).uniform(0.2, 1.0, plane.size).astype(np.float32)
+    buf.I_cur[...] = i_pre
     if engine == "numpy":
         buf.begin(np.full((nj + 1, ni + 1), sigma, np.float32), origin)
         factor = buf.indirect((0.0, 0.0), px, (1, 1))
@@ -316,9 +343,13 @@ def test_light_buffers_eq19_eq20(engine, post):
         factor = buf.factor((px[0], px[1], 1, 1))
         buf.end()
         depth, i_cur = buf.T, buf.I_cur
-    i_post = eq.indirect_light(1.0, ratio * sigma * ds_l)
+    y, x = px
+    i_post = eq.indirect_light(i_pre[y, x], ratio * sigma * ds_l)
     np.testing.assert_allclose(depth[px], sigma * ds_l, rtol=F32)
     np.testing.assert_allclose(i_cur[px], i_post, rtol=F32)
-    # Before the slab ends, its neighbours still carry I_pre = 1: I_a = (I_post + 5) / 6.
-    i_a = eq.six_mean(np.full((3, 3), i_post), np.ones((3, 3)))[1, 1]
-    np.testing.assert_allclose(np.asarray(factor)[0, 0], i_a * i_post if post else i_a, rtol=F32)
+    # I_a: I_post at the pixel with I_pre there and at its four neighbours (still I_pre: the
+    # slab ends after the read).
+    i_a = eq.six_mean(np.full((3, 3), i_post), i_pre[y - 1 : y + 2, x - 1 : x + 2])[1, 1]
+    # α_I = 1 at τ = ∞: what is left of eq. (20) is its light factor, I_post I_a (or I_a).
+    ref = eq.indirect_emission(np.inf, 1.0, i_post, i_a, post)
+    np.testing.assert_allclose(np.asarray(factor)[0, 0], ref, rtol=F32)

@@ -14,8 +14,8 @@ Modules, one per concept:
 
 - :mod:`~ivrom.fused.fastmath`: float16 bits, exp / expm1 / integer powers that vectorize;
 - :mod:`~ivrom.fused.transfer`: the transfer function as per-bin pieces with bends;
-- :mod:`~ivrom.fused.terms`: the per-sample equations (eqs. 8, 10, 12, 15, 16, 19, 20), each
-  tested against :mod:`ivrom.equations`;
+- :mod:`~ivrom.fused.terms`: the per-sample equations (eqs. 8, 10, 12, 15, 16, 20), each
+  tested against :mod:`ivrom.equations` (eq. 19's attenuation is in :mod:`~ivrom.fused.light`);
 - :mod:`~ivrom.fused.volume`: the per-axis volume layout and its preprocessing;
 - :mod:`~ivrom.fused.light`: the interleaved light buffer and the light volume;
 - :mod:`~ivrom.fused.slab`: compositing a view's slabs;

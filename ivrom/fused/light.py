@@ -91,10 +91,10 @@ def _light_begin(va, swap, ls, X, neg_ds, ratio, att_T, att_I):
 
 @njit(parallel=True, cache=True, error_model="numpy")
 def _indirect_factor(I_cur, att_I, origin, region, post, F):
-    """Eq. (20)'s light factor ``I_post · I_a`` (or ``I_a``) on the light-plane ``region =
-    (b0, a0, h, w)`` into ``F`` (h, w): ``I_a`` averages ``I_post`` at the pixel with ``I_cur``
-    there and at its four neighbours, ``I_post = I_cur · att_I`` where the slab lies (its window
-    at ``origin``)."""
+    """Li et al. 2008, eq. (20)'s light factor ``I_post · I_a`` (or ``I_a``) on the light-plane
+    ``region = (b0, a0, h, w)`` into ``F`` (h, w): ``I_a`` averages ``I_post`` at the pixel with
+    ``I_cur`` there and at its four neighbours, ``I_post = I_cur · att_I`` where the slab lies
+    (its window at ``origin``)."""
     b0, a0, h, wd = region
     ob, oa = origin
     hh, ww = att_I.shape

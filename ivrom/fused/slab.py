@@ -32,6 +32,7 @@ from ivrom.fused.terms import (
     shading_at,
     slab_emission_behind,
     slab_emission_front,
+    slab_emission_paper_at,
 )
 from ivrom.fused.transfer import table_args, transfer_at
 from ivrom.fused.volume import AxisVolume, load_rows
@@ -263,7 +264,7 @@ def _direct_weight(R, sl, V, L, b, p_lo, n):
         _depth_row(tf, L.LD, sl.f0, sl.f1, sl.fy0, sl.fx0, sl.fw, sl.ffy, sl.ffx, b, p_lo, n)
         if V.shadow == 2:
             for m in range(n):
-                wgt[m] = exp(-max(tf[m], np.float32(0.0))) * alpha[m]
+                wgt[m] = slab_emission_paper_at(alpha[m], tf[m])
         else:
             _depth_row(tb, L.LD, sl.b0, sl.b1, sl.by0, sl.bx0, sl.bw, sl.bfy, sl.bfx, b, p_lo, n)
             for m in range(n):
@@ -274,7 +275,7 @@ def _direct_weight(R, sl, V, L, b, p_lo, n):
         rho = V.rho
         if V.shadow == 2:
             for m in range(n):
-                wgt[m] = exp(-tf[m]) * alpha[m]
+                wgt[m] = slab_emission_paper_at(alpha[m], tf[m])
         elif not V.behind:
             for m in range(n):
                 wgt[m] = exp(-tf[m]) * slab_emission_front(nt[m], rho)
@@ -400,9 +401,12 @@ def _composite_slab(out, va, row_cols, sl, X, TA, V, L, scratch, rows, alive):
             _composite_tile(out, va, row_cols, sl, X, TA, V, L, scratch[wkr], rows[wkr], t, alive)
 
 
-def _light_arg(arr):
+def _light_arg(arr, like=None):
+    """A light-volume channel for the compiled loops: float16 as its bits; a missing one as a
+    dummy of ``like``'s dtype, so that the pair has one of two types (one compiled kernel
+    each)."""
     if arr is None:
-        return DUMMY3
+        return DUMMY3 if like is None else np.zeros((1, 1, 1), dtype=like.dtype)
     return arr.view(np.uint16) if arr.dtype == np.float16 else arr
 
 
@@ -539,7 +543,7 @@ def composite_fused(
     TA = _term_args(vol, terms)
     V = _view_args(vol, terms, model, light)
     LD = _light_arg(terms.light.get("depth") if terms.light else None)
-    LI = _light_arg(terms.light.get("indirect") if terms.light else None)
+    LI = _light_arg(terms.light.get("indirect") if terms.light else None, LD)
     order = range(kappa.size - 1, -1, -1) if model.from_behind else range(kappa.size)
     full = np.array([0, nj - 1, 0, ni - 1])
     set_threads(threads)

@@ -66,17 +66,18 @@ def opacity_at(neg_tau):
 
 @njit(cache=True, inline="always", error_model="numpy")
 def slab_emission_front(neg_tau, rho):
-    """Eq. (16)'s exact slab emission, light on the viewer's side: ``(1 − e^{−(1 + ρ)τ}) /
-    (1 + ρ)``; reference :func:`ivrom.equations.slab_emission`."""
+    """Li et al. 2008, eq. (16)'s exact slab emission, light on the viewer's side: ``(1 −
+    e^{−(1 + ρ)τ}) / (1 + ρ)``; reference :func:`ivrom.equations.slab_emission`."""
     one = np.float32(1.0)
     return expm1(neg_tau * (one + rho)) * (np.float32(-1.0) / (one + rho))
 
 
 @njit(cache=True, inline="always", error_model="numpy")
 def slab_emission_behind(neg_tau, rho):
-    """Eq. (16)'s exact slab emission, light entering from the back: ``τ e^{−τ}`` at ``ρ = 1``,
-    else ``e^{−min(ρ, 1) τ} (1 − e^{−|1 − ρ| τ}) / |1 − ρ|``, the form without overflow or
-    cancellation on either side of ``ρ = 1``; reference :func:`ivrom.equations.slab_emission`."""
+    """Li et al. 2008, eq. (16)'s exact slab emission, light entering from the back: ``τ e^{−τ}``
+    at ``ρ = 1``, else ``e^{−min(ρ, 1) τ} (1 − e^{−|1 − ρ| τ}) / |1 − ρ|``, the form without
+    overflow or cancellation on either side of ``ρ = 1``; reference
+    :func:`ivrom.equations.slab_emission`."""
     one = np.float32(1.0)
     if abs(one - rho) < 1e-6:
         return -neg_tau * exp(neg_tau)
@@ -85,9 +86,18 @@ def slab_emission_behind(neg_tau, rho):
 
 
 @njit(cache=True, inline="always", error_model="numpy")
+def slab_emission_paper_at(alpha, tau_light):
+    """Eq. (16) as printed (Li et al. 2008, eq. 16; ``ivrom.shadow = "paper"``): ``α_now^D
+    I_pre^D`` with ``I_pre = e^{−τ_light}``, the light before the slab; reference
+    :func:`ivrom.equations.slab_emission_paper`."""
+    return exp(-max(tau_light, np.float32(0.0))) * alpha
+
+
+@njit(cache=True, inline="always", error_model="numpy")
 def in_slab_emission_at(tau_v, tau_front, tau_back):
-    """Eq. (16) from a light volume: ``e^{−τ_f} τ_v (1 − e^{−x}) / x``, ``x = τ_v + τ_b − τ_f``
-    (docs/design.md §2); reference :func:`ivrom.equations.in_slab_emission`."""
+    """Li et al. 2008, eq. (16) from a light volume: ``e^{−τ_f} τ_v (1 − e^{−x}) / x``,
+    ``x = τ_v + τ_b − τ_f`` (docs/design.md §2); reference
+    :func:`ivrom.equations.in_slab_emission`."""
     one = np.float32(1.0)
     t_f = max(tau_front, np.float32(0.0))
     x = tau_v + (max(tau_back, np.float32(0.0)) - t_f)

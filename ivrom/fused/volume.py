@@ -2,7 +2,7 @@
 per-volume preprocessing that goes with it (non-zero runs, gradient peak, light-volume pads).
 
 A layout keeps each row ``(k, j)`` of the slice frame contiguous along ``i``
-(:func:`ivrom.shearwarp.slice_frame` gives the axes), so views along y read the ``[z, y, x]``
+(:func:`ivrom.shearwarp.slice_axes` gives the axes), so views along y read the ``[z, y, x]``
 volume itself and only views along x need a transposed copy.
 """
 
@@ -87,7 +87,7 @@ def _occupancy(va, swap, X, row_cols, bounds):
 @njit(parallel=True, cache=True, error_model="numpy")
 def _grad_peak_sq(v, inv_h):
     """max |∇v|² over the volume (central differences, one-sided at the borders), row by row
-    with :func:`_load_rows`."""
+    with :func:`load_rows`."""
     nz, ny, nx = v.shape
     best = np.zeros(nz, dtype=np.float32)
     for z in prange(nz):
