@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint format clean system-deps
+.PHONY: demo test bench lint format clean system-deps
 
 $(STAMP): pyproject.toml requirements.lock
 	@$(MAKE) --no-print-directory system-deps
@@ -30,6 +30,15 @@ test: $(STAMP)
 	$(BIN)/ivrom sweep experiments/sweeps/tracking.toml --quick --fresh --out results/tracking-quick
 	$(BIN)/ivrom regress
 	$(BIN)/ivrom stress --quick --out results/stress-quick
+
+# The bench times its peers too: VTK (the optional extra `peers`), offscreen through EGL or OSMesa.
+bench: $(STAMP)
+	$(BIN)/python -m pip install -q -c requirements.lock -e '.[peers]'
+	@if command -v apt-get >/dev/null 2>&1 && ! ls /usr/lib/*/libEGL_mesa.so* >/dev/null 2>&1; then \
+		(apt-get update -qq && apt-get install -y -qq libegl-mesa0 libgl1-mesa-dri) >/dev/null 2>&1 \
+			|| echo "note: Mesa's EGL could not be installed; bench records VTK as skipped"; \
+	fi
+	$(BIN)/ivrom bench
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
