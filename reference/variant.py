@@ -213,6 +213,14 @@ def _available_variants() -> list[str]:
     return list(mi.variants())
 
 
+def _plain_reason(variant: str, why: str) -> str:
+    """A probe's failure in one short line: a CUDA variant that fails because no GPU or driver
+    answers says so, instead of DrJit's initialization error."""
+    if variant.startswith("cuda") and "cuda" in why.lower():
+        return "no usable CUDA GPU"
+    return why if len(why) <= 100 else why[:97] + "..."
+
+
 def choose_variant(requested: str | None = None, *, cache_dir: Path | None = None) -> str:
     """The variant to render with; the choice and the reason are logged on stderr.
 
@@ -245,7 +253,7 @@ def choose_variant(requested: str | None = None, *, cache_dir: Path | None = Non
         if ok:
             _log_choice(variant, "; ".join(reasons) or "first that works")
             return variant
-        reasons.append(f"{variant}: {why if len(why) <= 100 else why[:97] + '...'}")
+        reasons.append(f"{variant}: {_plain_reason(variant, why)}")
     raise InputError(f"no Mitsuba variant works here ({'; '.join(reasons)})")
 
 

@@ -684,6 +684,15 @@ def test_probe_runs_in_a_child_and_is_cached(tmp_path):
     assert probe_variant("scalar_rgb") == (True, "ok")
 
 
+def test_a_failed_cuda_probe_reads_as_one_plain_line():
+    from reference.variant import _plain_reason
+
+    why = "ImportError: jit_init_thread_state(): the CUDA backend hasn't been initialized."
+    assert _plain_reason("cuda_ad_rgb", why) == "no usable CUDA GPU"
+    assert _plain_reason("llvm_ad_rgb", "x" * 300) == "x" * 97 + "..."
+    assert _plain_reason("llvm_ad_rgb", "libLLVM missing") == "libLLVM missing"
+
+
 def test_choose_variant_honours_the_request_and_rejects_unknown_ones():
     assert choose_variant(VARIANT) == VARIANT
     with pytest.raises(InputError, match="--variant"):
