@@ -149,11 +149,14 @@ class View:
         """Edge length of one (square) pixel, world units."""
         return self.extent / self.width
 
-    def pixel_centres(self) -> np.ndarray:
-        """World points ``(H, W, 3)`` of the pixel centres on the image plane through the origin."""
+    def pixel_centres(self, rows=None, cols=None) -> np.ndarray:
+        """World points ``(H, W, 3)`` of the pixel centres on the image plane through the origin
+        (or of the given ``rows`` and ``cols`` only, ``(len(rows), len(cols), 3)``)."""
         px = self.pixel_size
-        u = (np.arange(self.width) + 0.5 - 0.5 * self.width) * px
-        v = (0.5 * self.height - np.arange(self.height) - 0.5) * px
+        rows = np.arange(self.height) if rows is None else np.asarray(rows)
+        cols = np.arange(self.width) if cols is None else np.asarray(cols)
+        u = (cols + 0.5 - 0.5 * self.width) * px
+        v = (0.5 * self.height - rows - 0.5) * px
         return u[None, :, None] * self.right + v[:, None, None] * self.up
 
     def world_to_pixel(self, p_xyz: np.ndarray) -> np.ndarray:

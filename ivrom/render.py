@@ -193,7 +193,8 @@ def render(
     view = scene.view(geometry)
     d_v = view.d_v
     engine = engine_for(scene)
-    lit, shaded, want_indirect, want_direct, light_mode = _needs(scene, model, fast, geometry)
+    needs = _needs(scene, model, fast, geometry)
+    lit, shaded, want_indirect, want_direct, light_mode = needs
     fac = factorize(geometry, d_v)
     vol = engine.volume(prepared, fac.axis, shaded)
     nk, nj, ni = vol.shape
@@ -210,7 +211,7 @@ def render(
             light_plane, ds_l, scene.transfer.sigma_i_ratio, want_indirect, settings.indirect_post
         )
     grad_factor = engine.grad_factor(prepared, vol) if shaded and want_direct else 0.0
-    terms = _view_terms(scene, prepared, fac, fast, model, lv_layout, d_v, grad_factor)
+    terms = _view_terms(scene, prepared, fac, fast, needs, lv_layout, d_v, grad_factor)
     m = engine.m
     plane = ImagePlane.covering((fac.shear[0] / m, fac.shear[1] / m), nj, ni, kappa)
     slab = _slab_model(scene, fac, d_v, h, lit, light_mode, from_behind)
@@ -287,11 +288,12 @@ def _slab_model(scene, fac, d_v, h, lit, light_mode, from_behind) -> SlabModel:
     )
 
 
-def _view_terms(scene, prepared, fac, fast, model, light, d_v, grad_factor) -> ViewTerms:
-    """The view's :class:`~ivrom.compositing.ViewTerms`; ``grad_factor`` turns the engine's
-    gradient into ``|∇v| / max|∇v|`` (eq. 10's ``w_D`` before ``w_direct``)."""
+def _view_terms(scene, prepared, fac, fast, needs, light, d_v, grad_factor) -> ViewTerms:
+    """The view's :class:`~ivrom.compositing.ViewTerms` for ``needs`` (:func:`_needs`);
+    ``grad_factor`` turns the engine's gradient into ``|∇v| / max|∇v|`` (eq. 10's ``w_D``
+    before ``w_direct``)."""
     settings = scene.ivrom
-    lit, shaded, want_indirect, want_direct, _ = _needs(scene, model, fast, prepared.geometry)
+    lit, shaded, want_indirect, want_direct, _ = needs
     shading = None
     if shaded and want_direct:
         c = settings.w_direct * grad_factor

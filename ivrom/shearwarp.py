@@ -319,18 +319,8 @@ def warp_coordinates(
 def warp_affine(plane: ImagePlane, fac: Factorization, geometry: VolumeGeometry, view: View):
     """:func:`warp_coordinates` of the camera grid as ``(origin, d_col, d_row)``: pixel
     ``(r, c)`` lands at ``origin + c d_col + r d_row`` (each (2,), row then column)."""
-    px = view.pixel_size
-    u0 = (0.5 - 0.5 * view.width) * px
-    v0 = (0.5 * view.height - 0.5) * px
-    corners = np.array(
-        [
-            u0 * view.right + v0 * view.up,
-            (u0 + px) * view.right + v0 * view.up,
-            u0 * view.right + (v0 - px) * view.up,
-        ]
-    )
-    c = warp_coordinates(corners, plane, fac, geometry)
-    return c[:, 0], c[:, 1] - c[:, 0], c[:, 2] - c[:, 0]
+    c = warp_coordinates(view.pixel_centres([0, 1], [0, 1]), plane, fac, geometry)
+    return c[:, 0, 0], c[:, 0, 1] - c[:, 0, 0], c[:, 1, 0] - c[:, 0, 0]
 
 
 def warp(
