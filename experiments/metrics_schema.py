@@ -5,11 +5,14 @@ whether it may be null), the rows' names and models from :data:`experiments.comp
 :data:`~experiments.compare.EXTRA_ROWS`, the variants from :data:`reference.variant.VARIANTS`
 and the library versions from :data:`experiments.metrics.METRIC_LIBRARIES`: nothing is written
 twice. ``experiments/schemas/metrics.schema.json`` is this schema as a file, for readers outside
-Python; ``tests/test_metric_registry.py`` holds it to :func:`metrics_schema`, and
+Python; ``tests/test_metric_registry.py`` holds it to :func:`schema_text`, and
 
     python -m experiments.metrics_schema > experiments/schemas/metrics.schema.json
 
-rewrites it after a change of any of those.
+rewrites it after a change of the metrics, the variants or the libraries. The file names no
+rows or models (strings there): the model registry extends them, so a new model is one file and
+one registry line, and :func:`metrics_schema` fills their names in for validation, as
+:func:`experiments.converge.converge_schema` does for ``converge.json``.
 """
 
 from __future__ import annotations
@@ -33,19 +36,22 @@ def _metric_schema(m: Metric) -> dict[str, Any]:
     return out
 
 
-def _row_schema() -> dict[str, Any]:
+def _row_schema(named: bool) -> dict[str, Any]:
+    """One row of ``metrics.json``; ``named``: its name, model and estimator enumerated from the
+    rows the code compares (the file leaves them strings)."""
     from experiments.compare import EXTRA_ROWS, ROWS
 
     rows = (*ROWS, *EXTRA_ROWS)
-    models = list(dict.fromkeys(r.ivrom_model for r in rows))
-    estimators = list(dict.fromkeys(r.reference_estimator for r in rows))
+    names = {
+        "name": [r.name for r in rows],
+        "ivrom_model": list(dict.fromkeys(r.ivrom_model for r in rows)),
+        "reference_estimator": list(dict.fromkeys(r.reference_estimator for r in rows)),
+    }
     return {
         "type": "object",
         "required": ["name", "ivrom_model", "reference_estimator", "ivrom_seconds", "metrics"],
         "properties": {
-            "name": {"enum": [r.name for r in rows]},
-            "ivrom_model": {"enum": models},
-            "reference_estimator": {"enum": estimators},
+            **{k: {"enum": v} if named else {"type": "string"} for k, v in names.items()},
             "overrides": {"type": "array", "items": {"type": "string"}},
             "ivrom_seconds": {"type": "number", "minimum": 0},
             "metrics": {
@@ -63,8 +69,9 @@ def _row_schema() -> dict[str, Any]:
     }
 
 
-def metrics_schema() -> dict[str, Any]:
-    """The JSON Schema of ``metrics.json``, from the registries it describes."""
+def metrics_schema(named: bool = True) -> dict[str, Any]:
+    """The JSON Schema of ``metrics.json``, from the registries it describes; ``named=False``
+    leaves the rows' names, models and estimators strings (the file's form)."""
     from experiments.metrics import METRIC_LIBRARIES
     from reference.variant import VARIANTS
 
@@ -115,14 +122,15 @@ def metrics_schema() -> dict[str, Any]:
                     },
                 },
             },
-            "rows": {"type": "array", "minItems": 1, "items": _row_schema()},
+            "rows": {"type": "array", "minItems": 1, "items": _row_schema(named)},
         },
     }
 
 
 def schema_text() -> str:
-    """:func:`metrics_schema` as the text of ``experiments/schemas/metrics.schema.json``."""
-    return json.dumps(metrics_schema(), indent=2, ensure_ascii=False) + "\n"
+    """:func:`metrics_schema` without the rows' names: the text of
+    ``experiments/schemas/metrics.schema.json``."""
+    return json.dumps(metrics_schema(named=False), indent=2, ensure_ascii=False) + "\n"
 
 
 def validate_metrics_json(data: dict[str, Any]) -> None:

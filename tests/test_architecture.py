@@ -70,7 +70,21 @@ def _imports(module: str, path: Path) -> list[tuple[str, bool]]:
     return out
 
 
+#: The one dynamic import: the model registry imports the modules its ``MODULES`` tuple names
+#: (a literal, read here), so that a model is one file and one line; they join the graph.
+REGISTRY_MODULE = "ivrom.models"
+
+
+def _registered_models() -> list[str]:
+    tree = ast.parse(MODULES[REGISTRY_MODULE].read_text())
+    for node in tree.body:
+        if isinstance(node, ast.AnnAssign) and getattr(node.target, "id", "") == "MODULES":
+            return [f"{REGISTRY_MODULE}.{x}" for x in ast.literal_eval(node.value)]
+    raise AssertionError("ivrom/models/__init__.py has no literal MODULES tuple")
+
+
 GRAPH = {m: _imports(m, p) for m, p in MODULES.items()}
+GRAPH[REGISTRY_MODULE] += [(m, True) for m in _registered_models()]
 
 
 def _cycles(edges: dict[str, set[str]]) -> list[list[str]]:
@@ -130,16 +144,30 @@ def test_layers_import_downwards_only(module):
         assert not top_level, f"{module} imports {target} at module level"
 
 
-@pytest.mark.parametrize("module", sorted(MODULES))
-def test_no_dynamic_imports(module):
-    tree = ast.parse(MODULES[module].read_text())
-    for node in ast.walk(tree):
+def _dynamic_imports(module: str) -> list[int]:
+    out = []
+    for node in ast.walk(ast.parse(MODULES[module].read_text())):
         if isinstance(node, ast.Call):
             f = node.func
             name = (
                 f.id if isinstance(f, ast.Name) else f.attr if isinstance(f, ast.Attribute) else ""
             )
-            assert name not in ("__import__", "import_module"), f"{module}:{node.lineno}"
+            if name in ("__import__", "import_module"):
+                out.append(node.lineno)
+    return out
+
+
+@pytest.mark.parametrize("module", sorted(set(MODULES) - {REGISTRY_MODULE}))
+def test_no_dynamic_imports(module):
+    assert _dynamic_imports(module) == [], module
+
+
+def test_the_model_registry_imports_exactly_the_model_files():
+    # One call, over MODULES; and every model file in the package is named there (the record's
+    # protocol, model.py, is none).
+    assert len(_dynamic_imports(REGISTRY_MODULE)) == 1
+    files = {p.stem for p in (ROOT / "ivrom" / "models").glob("*.py")} - {"__init__", "model"}
+    assert sorted(m.rpartition(".")[2] for m in _registered_models()) == sorted(files)
 
 
 def test_importing_the_cli_imports_neither_the_other_packages_nor_mitsuba():

@@ -26,7 +26,8 @@ def test_the_comparison_pages_python_example_runs(tmp_path, monkeypatch, capsys)
     assert "<table>" in report.read_text()
 
 
-DESIGN = Path(__file__).parent.parent / "docs" / "design.md"
+ROOT = Path(__file__).parent.parent
+DESIGN = ROOT / "docs" / "design.md"
 
 
 def test_the_design_pages_model_example_is_the_whole_diff(tmp_path):
@@ -53,11 +54,19 @@ def test_the_design_pages_model_example_is_the_whole_diff(tmp_path):
         "    message = str(e)\n"
         "print(MODELS[-1], 'ambient' in INDIRECT_MODELS, r.image.max() > 0, not r.direct.any())\n"
         "print(message)\n"
+        # The comparison gains its row, and the schema file (which names no rows) still holds.
+        "from experiments.compare import ALL_ROW_NAMES\n"
+        "from experiments.metrics_schema import metrics_schema, schema_text\n"
+        "from importlib import resources\n"
+        "schema = metrics_schema()['properties']['rows']['items']['properties']\n"
+        "file = (resources.files('experiments') / 'schemas' / 'metrics.schema.json').read_text()\n"
+        "print(ALL_ROW_NAMES[-1], 'ambient' in schema['name']['enum'], file == schema_text())\n"
     )
     out = subprocess.run(
         [sys.executable, "-c", code],
         cwd=tmp_path,
-        env={**os.environ, "PYTHONPATH": str(tmp_path)},
+        # The patched package first; experiments/ from the tree.
+        env={**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), str(ROOT)])},
         capture_output=True,
         text=True,
         check=True,
@@ -65,4 +74,5 @@ def test_the_design_pages_model_example_is_the_whole_diff(tmp_path):
     assert out.stdout.splitlines() == [
         "ambient True True True",
         "scene: ivrom.ambient_level must be in [0, 1]",
+        "ambient True True",
     ], out.stdout

@@ -48,6 +48,9 @@ def test_the_schemas_name_every_row_of_the_comparison():
     # The file lists no rows of its own: they come from the code, as a new model's row does.
     converge = json.loads(_schema_file("converge.schema.json"))
     assert "enum" not in converge["properties"]["rows"]["propertyNames"]
+    stored = json.loads(_schema_file("metrics.schema.json"))["properties"]["rows"]["items"]
+    for key in ("name", "ivrom_model", "reference_estimator"):
+        assert stored["properties"][key] == {"type": "string"}
 
 
 def test_every_consumer_reads_the_registry():

@@ -4,42 +4,44 @@ A model is a :class:`~ivrom.models.model.Model` record: its name, description an
 its own ``[ivrom]`` settings (parsed and range-checked from the record by :mod:`ivrom.scene`),
 what it needs of the renderer, whether the fused engine renders it, and its indirect term's
 hooks for the NumPy engine. The renderer, the scene format and experiments/ read these records;
-none of them tests a model's name. Adding a model is one file here and one line in
-:data:`REGISTRY` (docs/design.md, "Adding a model").
+none of them tests a model's name. Adding a model is one file here and its module's name, one
+line, in :data:`MODULES` (docs/design.md, "Adding a model").
 """
 
 from __future__ import annotations
 
+import importlib
+
 from ivrom.errors import InputError
-from ivrom.models import (
-    absorption,
-    blinn_phong,
-    diffusion,
-    direct,
-    indirect,
-    ivrom,
-    kniss,
-    kniss_diffusion,
-    oz,
-)
 from ivrom.models.model import FitRange, Model, Setting
 
-__all__ = ["INDIRECT_MODELS", "MODELS", "REGISTRY", "FitRange", "Model", "Setting", "get_model"]
+__all__ = [
+    "INDIRECT_MODELS",
+    "MODELS",
+    "MODULES",
+    "REGISTRY",
+    "FitRange",
+    "Model",
+    "Setting",
+    "get_model",
+]
 
+#: The registry: each model's module in this package (its record is the module's ``MODEL``),
+#: in ``--model``'s order.
+MODULES: tuple[str, ...] = (
+    "absorption",
+    "blinn_phong",
+    "direct",
+    "indirect",
+    "ivrom",
+    "kniss",
+    "oz",
+    "kniss_diffusion",
+    "diffusion",
+)
 #: Every model by name, in ``--model``'s order.
 REGISTRY: dict[str, Model] = {
-    m.name: m
-    for m in (
-        absorption.MODEL,
-        blinn_phong.MODEL,
-        direct.MODEL,
-        indirect.MODEL,
-        ivrom.MODEL,
-        kniss.MODEL,
-        oz.MODEL,
-        kniss_diffusion.MODEL,
-        diffusion.MODEL,
-    )
+    m.name: m for m in (importlib.import_module(f"{__name__}.{x}").MODEL for x in MODULES)
 }
 #: The models' names.
 MODELS: tuple[str, ...] = tuple(REGISTRY)
