@@ -667,7 +667,8 @@ def scene_from_dict(raw: dict[str, Any], *, name: str = "scene", base_dir: str =
 
 def parse_override(item: str) -> tuple[list[str], Any]:
     """``"ivrom.w_direct=0"`` → ``(["ivrom", "w_direct"], 0)``; values in TOML syntax, a bare
-    word is a string."""
+    word is a string. A model's setting may be named as in its table, ``ivrom.kniss.cone_deg``,
+    and comes back as its flat key (``["ivrom", "kniss_cone_deg"]``)."""
     if "=" not in item:
         raise InputError(f"--set {item!r}: expected KEY=VALUE")
     if any(c in item for c in "\n\r\0"):
@@ -675,8 +676,12 @@ def parse_override(item: str) -> tuple[list[str], Any]:
         raise InputError(f"--set {item!r}: a value must be one line (no newline or NUL)")
     key, value = item.split("=", 1)
     path = [p.strip() for p in key.strip().split(".")]
+    if len(path) == 3 and path[0] == "ivrom" and path[1] in REGISTRY and path[2]:
+        path = ["ivrom", _model_setting_key(item, path[1], path[2])]
     if len(path) != 2 or not all(path):
-        raise InputError(f"--set {item!r}: KEY must be TABLE.KEY, e.g. ivrom.w_direct")
+        raise InputError(
+            f"--set {item!r}: KEY must be TABLE.KEY (or ivrom.MODEL.SETTING), e.g. ivrom.w_direct"
+        )
     try:
         parsed = tomllib.loads(f"v = {value.strip()}")["v"]
     except tomllib.TOMLDecodeError:
@@ -684,6 +689,18 @@ def parse_override(item: str) -> tuple[list[str], Any]:
     except RecursionError:
         raise InputError(f"--set {key.strip()}: value nested too deeply") from None
     return path, parsed
+
+
+def _model_setting_key(item: str, name: str, setting: str) -> str:
+    """The flat ``[ivrom]`` key of model ``name``'s setting ``setting`` (``kniss``, ``cone_deg``
+    → ``kniss_cone_deg``), as :func:`_model_tables` reads a scene's ``[ivrom.<model>]``."""
+    model = REGISTRY[name]
+    keys = {st.name: model.key(st) for st in model.settings}
+    if setting not in keys:
+        raise InputError(
+            f"--set {item!r}: unknown key ivrom.{name}.{setting}{_suggestion(setting, keys)}"
+        )
+    return keys[setting]
 
 
 def _apply_override(raw: dict[str, Any], item: str) -> None:

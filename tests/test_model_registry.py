@@ -160,6 +160,18 @@ def test_a_model_table_is_its_flat_keys():
         scene_from_dict(_raw({"direct": {"x": 1}}))
 
 
+def test_a_model_setting_is_set_from_the_command_line_as_in_its_table():
+    flat = load_scene("slab", ["ivrom.kniss_cone_deg=10", "ivrom.oz_octaves=3"])
+    table = load_scene("slab", ["ivrom.kniss.cone_deg=10", "ivrom.oz.octaves=3"])
+    assert table == flat and table.content_hash() == flat.content_hash()
+    with pytest.raises(InputError, match=r"unknown key ivrom.kniss.cone \(did you mean cone_deg"):
+        load_scene("slab", ["ivrom.kniss.cone=10"])
+    with pytest.raises(InputError, match=r"KEY must be TABLE.KEY \(or ivrom.MODEL.SETTING\)"):
+        load_scene("slab", ["ivrom.nomodel.cone_deg=10"])
+    with pytest.raises(InputError, match=r"unknown key ivrom.direct.x"):
+        load_scene("slab", ["ivrom.direct.x=1"])
+
+
 def _uniform_field(prepared, scene, d_v):
     """``J = 1`` everywhere: the light the absorption model's voxels emit."""
     nz, ny, nx = prepared.geometry.shape_zyx
