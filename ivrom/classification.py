@@ -136,7 +136,8 @@ def as_storage(x: np.ndarray, dtype, *, dim: bool = False) -> np.ndarray:
     x = np.asarray(x)
     if dtype != np.float16 or x.dtype == np.float16 or not dim:
         return x.astype(dtype, copy=False)
-    x = x.astype(np.float32, copy=False)
+    # C order: the subnormals are patched through a flat view, which a copy would swallow.
+    x = np.ascontiguousarray(x, dtype=np.float32)
     u = x.view(np.uint32)
     sign = (u >> 16) & np.uint32(0x8000)
     a = u & np.uint32(0x7FFFFFFF)

@@ -529,27 +529,42 @@ def _depth_layout(t: np.ndarray, dtype) -> np.ndarray:
     """
     nk, nj, ni = t.shape
     out = np.empty((nk, nj + 2, ni + 2), dtype=dtype)
-    for k in range(nk):
-        d = np.empty((nj + 2, ni + 2), dtype=np.float32)
-        d[1:-1, 1:-1] = as_float32(np.asarray(t[k]), signed=False)
-        _extrapolate_pads(d)
-        out[k] = d if dtype == np.float32 else as_storage(d, dtype, dim=True)
+    if t.dtype == dtype:
+        # The interior is the sweep's values as they are: copied in their storage type (a
+        # float16 → float32 → float16 round trip would give the same bits at 3× the cost).
+        out[:, 1:-1, 1:-1] = t
+    else:
+        for k in range(nk):
+            out[k, 1:-1, 1:-1] = as_storage(as_float32(np.asarray(t[k])), dtype, dim=True)
+    top, bottom, left, right = _extrapolated_pads(t)
+    store = (lambda x: x) if dtype == np.float32 else (lambda x: as_storage(x, dtype, dim=True))
+    out[:, 0, 1:-1], out[:, -1, 1:-1] = store(top), store(bottom)
+    out[:, :, 0], out[:, :, -1] = store(left), store(right)
     return out
 
 
-def _extrapolate_pads(d: np.ndarray) -> None:
-    """Fill the one-voxel pad of a ``(nj + 2, ni + 2)`` slice by linear extrapolation of its
-    two outermost rows and columns (the edge value where there is only one)."""
-    if d.shape[0] > 3:
-        d[0, 1:-1] = 2 * d[1, 1:-1] - d[2, 1:-1]
-        d[-1, 1:-1] = 2 * d[-2, 1:-1] - d[-3, 1:-1]
-    else:
-        d[0, 1:-1], d[-1, 1:-1] = d[1, 1:-1], d[-2, 1:-1]
-    if d.shape[1] > 3:
-        d[:, 0] = 2 * d[:, 1] - d[:, 2]
-        d[:, -1] = 2 * d[:, -2] - d[:, -3]
-    else:
-        d[:, 0], d[:, -1] = d[:, 1], d[:, -2]
+def _extrapolated_pads(t: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The one-voxel pad of every slice ``t[k]`` (float32): linear extrapolation of the two
+    outermost rows, then of the two outermost columns with those rows (the edge value where
+    there is only one). Returns the top and bottom rows ``(nk, ni)`` and the left and right
+    columns, corners included, ``(nk, nj + 2)``."""
+
+    def f32(a: np.ndarray) -> np.ndarray:
+        return as_float32(np.ascontiguousarray(a), signed=False).astype(np.float32, copy=False)
+
+    def beyond(first: np.ndarray, second: np.ndarray | None) -> np.ndarray:
+        return first if second is None else 2 * first - second
+
+    nj, ni = t.shape[1:]
+    top = beyond(f32(t[:, 0]), f32(t[:, 1]) if nj > 1 else None)
+    bottom = beyond(f32(t[:, -1]), f32(t[:, -2]) if nj > 1 else None)
+
+    def column(i: int) -> np.ndarray:
+        return np.concatenate([top[:, i : i + 1], f32(t[:, :, i]), bottom[:, i : i + 1]], axis=1)
+
+    left = beyond(column(0), column(1) if ni > 1 else None)
+    right = beyond(column(ni - 1), column(ni - 2) if ni > 1 else None)
+    return top, bottom, left, right
 
 
 def _block_mean(a: np.ndarray, m: int) -> np.ndarray:

@@ -299,6 +299,8 @@ def test_float16_encode_and_decode_are_numpys_bit_for_bit():
         bits[np.isfinite(bits)],
         np.array([0.0, -0.0, 2**-14, 2**-24, 2**-25, 65504, 65520, 1e30, 1e-40], np.float32),
     ]
+    # A transposed (non-C-ordered) array too: its subnormals are patched through a flat view.
+    cases.append(cases[5][: 300 * 300].reshape(300, 300).T)
     with np.errstate(over="ignore"):
         for x in cases:
             got = as_storage(x, np.float16, dim=True)
