@@ -101,6 +101,24 @@ SlabArgs = namedtuple(
 #: faces, the padded indirect factor ``LI`` with the colours.
 LightArgs = namedtuple("LightArgs", "T F ly lx f_b0 f_a0 lfy lfx LD LI")
 
+#: The slabs one compiled call composites: :func:`slab_table`'s tables ``SI`` (Q, 27) and
+#: ``SF`` (Q, 13), and ``order`` the rows to composite, in compositing order (with a progress
+#: bar, a frame is several calls, each a part of the frame's order).
+Slabs = namedtuple("Slabs", "SI SF order")
+
+#: The frame's buffers (:func:`_work`), allocated once so that no worker allocates inside the
+#: frame. Per worker: ``scratch`` (workers, 9, TILE + 1, cols), a tile's classified voxel rows
+#: (and the light plane's attenuation, :func:`att_tile`), ``rows`` (workers, 10, cols), a pixel
+#: row's optics and weights, ``cols ≥ ni + 4``, and ``tmp`` (workers, 3 · OPEN_RUNS) for
+#: :func:`_reopen`. Per pixel row: its open runs ``alive`` (Hi, OPEN_RUNS, 2) and their count
+#: ``n_alive`` (Hi,).
+WorkArgs = namedtuple("WorkArgs", "scratch rows alive n_alive tmp")
+
+#: One worker's share of :data:`WorkArgs`: its ``S`` (9, TILE + 1, cols), ``R`` (10, cols) and
+#: ``tmp`` (3 · OPEN_RUNS,), and the shared ``alive``, ``n_alive``, which need no copy: a pixel
+#: row lies in one tile per slab, so one worker at a time updates its runs.
+Scratch = namedtuple("Scratch", "S R alive n_alive tmp")
+
 # Columns of slab_table's integer (SI) and float32 (SF) tables: the SlabArgs fields, the slab's
 # non-zero box (r0, r1, c0, c1) and, for an interleaved light buffer, the box's window on the
 # light plane (origin ob, oa; shift fractions cfy, cfx), the view's shift over the light's
@@ -221,11 +239,12 @@ def _classify_tile(S, R, va, sl, X, TA, V, j_base, nrows, c_lo, ncols):
 
 
 @njit(cache=True, inline="always", error_model="numpy")
-def _decode_run(S, r, seen, sht, at, q0, n, X, TA, V, j_in, first, wk, bends):
-    """``n`` seen voxels from ``at`` into scratch row ``r`` from column ``q0``: σ_t (0 outside
-    the slice's rows), direct colour ``albedo · S`` with ``S = 1 + w_D (p_D − 1)`` from the
-    view's table ``sht`` of normal codes (eqs. 8, 10), indirect colour ``albedo · w_I`` (eq.
-    12); written when ``first``, else added with weight ``wk``."""
+def _decode_run(S, r, seen, sht, run, X, TA, V, j_in, first, wk, bends):
+    """``run = (at, q0, n)``: ``n`` seen voxels from ``at`` into scratch row ``r`` from column
+    ``q0``: σ_t (0 outside the slice's rows), direct colour ``albedo · S`` with ``S = 1 + w_D
+    (p_D − 1)`` from the view's table ``sht`` of normal codes (eqs. 8, 10), indirect colour
+    ``albedo · w_I`` (eq. 12); written when ``first``, else added with weight ``wk``."""
+    at, q0, n = run
     one = np.float32(1.0)
     for m in range(n):
         val = seen.values[at + m]
@@ -293,9 +312,8 @@ def _decode_tile(S, seen, sht, sl, X, TA, V, j_base, nrows, c_lo, ncols):
                 i0, i1 = seen.runs[ri, 0], seen.runs[ri, 1]
                 lo, hi = max(i0, c_lo), min(i1, c_hi)
                 if lo < hi:
-                    first = which == 0
-                    _decode_run(S, r, seen, sht, at + lo - i0, lo - c_lo, hi - lo, X, TA, V, j_in,
-                                first, wk, bends)  # fmt: skip
+                    run = (at + lo - i0, lo - c_lo, hi - lo)
+                    _decode_run(S, r, seen, sht, run, X, TA, V, j_in, which == 0, wk, bends)
                 at += i1 - i0
         # Pad columns take the edge voxel's colours (σ_t stays 0).
         if c_lo < 0:
@@ -525,9 +543,11 @@ def _reopen(trow, alive, n_alive, b, et, tmp):
 
 
 @njit(cache=True, inline="always", error_model="numpy")
-def _composite_row(out, S, R, row_cols, sl, V, L, b, rr, c_lo, alive, n_alive, tmp):
-    """Composite pixel row ``b`` (tile row ``rr``, scratch columns from ``c_lo``) over its runs
-    of open rays that can see the slab's non-zero voxels, and update those runs."""
+def _composite_row(out, W, row_cols, sl, V, L, b, rr, c_lo):
+    """Composite pixel row ``b`` (tile row ``rr``, scratch columns from ``c_lo`` of the worker's
+    :data:`Scratch` ``W``) over its runs of open rays that can see the slab's non-zero voxels,
+    and update those runs."""
+    alive, n_alive, tmp = W.alive, W.n_alive, W.tmp
     p_lo, p_hi = sl.a_lo, sl.a_hi
     if V.use_rows:
         s_lo, s_hi = _row_span(row_cols, sl, b + sl.y0, b + sl.y0 + 1, V.nj)
@@ -539,7 +559,7 @@ def _composite_row(out, S, R, row_cols, sl, V, L, b, rr, c_lo, alive, n_alive, t
         lo, hi = max(p_lo, alive[b, r, 0]), min(p_hi, alive[b, r, 1])
         closed = 0
         if lo < hi:
-            closed = _composite_span(out, S, R, sl, V, L, b, rr, c_lo, lo, hi)
+            closed = _composite_span(out, W.S, W.R, sl, V, L, b, rr, c_lo, lo, hi)
         tmp[r] = closed
         shut += closed
     if shut > 0:
@@ -547,15 +567,14 @@ def _composite_row(out, S, R, row_cols, sl, V, L, b, rr, c_lo, alive, n_alive, t
 
 
 @njit(cache=True, error_model="numpy")
-def _composite_tile(out, src, sht, row_cols, sl, X, TA, V, L, S, R, b_lo, b_hi, work_rows):
-    """Composite pixel rows ``b_lo..b_hi`` of one slab with one worker's scratch ``S``, ``R``;
+def _composite_tile(out, src, sht, row_cols, sl, X, TA, V, L, W, b_lo, b_hi):
+    """Composite pixel rows ``b_lo..b_hi`` of one slab with one worker's :data:`Scratch` ``W``;
     rows whose rays are all closed are skipped before anything is classified.
 
     ``src = (va, swap, seen, classified)``: the scalar volume or the classified volume's seen
-    voxels (:func:`ivrom.fused.classified.seen_args`), ``sht`` the view's shading table;
-    ``work_rows = (alive, n_alive, tmp)``: each pixel row's open runs and the worker's scratch.
+    voxels (:func:`ivrom.fused.classified.seen_args`), ``sht`` the view's shading table.
     """
-    alive, n_alive, tmp = work_rows
+    S, R, alive, n_alive = W.S, W.R, W.alive, W.n_alive
     nj = V.nj
     p_min, p_max = 1 << 30, -1
     for b in range(b_lo, b_hi):
@@ -586,21 +605,22 @@ def _composite_tile(out, src, sht, row_cols, sl, X, TA, V, L, S, R, b_lo, b_hi, 
     if V.light == _LIGHT_VOLUME:
         _light_volume_channel(S, L, sl, V, j_base, nrows, c_lo, ncols)
     for b in range(b_lo, b_hi):
-        _composite_row(out, S, R, row_cols, sl, V, L, b, b - b_lo, c_lo, alive, n_alive, tmp)
+        _composite_row(out, W, row_cols, sl, V, L, b, b - b_lo, c_lo)
 
 
 @njit(parallel=True, cache=True, error_model="numpy")
-def _frame_tiles(out, va, swap, seen, classified, sht, row_cols, SI, SF, order, X, TA, V, L, work):
-    """Composite slabs ``order`` into ``out`` (7, Hi, Wi) without an interleaved light buffer:
-    Li et al. 2008, eqs. (16)–(20). One worker per thread takes tiles of ``TILE`` rows
+def _frame_tiles(out, va, seen, classified, sht, row_cols, slabs, X, TA, V, L, work):
+    """Composite :data:`Slabs` ``slabs`` into ``out`` (7, Hi, Wi) without an interleaved light
+    buffer: Li et al. 2008, eqs. (16)–(20). One worker per thread takes tiles of ``TILE`` rows
     round-robin and carries each through every slab, so its rows stay in cache.
 
-    ``L``: the light volume's :data:`LightArgs` (its buffer fields unused); ``work = (scratch,
-    rows, alive, n_alive, tmp)``: per worker ``scratch`` (9, TILE + 1, cols) and ``rows`` (10,
-    cols), ``cols ≥ ni + 4``, per pixel row its open runs ``alive`` (Hi, OPEN_RUNS, 2) and
-    their count, per worker ``tmp`` (3 · OPEN_RUNS,).
+    ``va``, ``seen``, ``classified``: :func:`_composite_tile`'s ``src`` (``va`` held as
+    ``V.swap`` says); ``L``: the light volume's :data:`LightArgs` (its buffer fields unused);
+    ``work``: :data:`WorkArgs`.
     """
+    SI, SF, order = slabs
     scratch, rows, alive, n_alive, tmp = work
+    swap = V.swap
     n_tiles = (out.shape[1] + TILE - 1) // TILE
     n_workers = scratch.shape[0]
     for wkr in prange(n_workers):
@@ -613,23 +633,22 @@ def _frame_tiles(out, va, swap, seen, classified, sht, row_cols, SI, SF, order, 
                 b_lo, b_hi = max(t * TILE, sl.lo), min((t + 1) * TILE, sl.hi)
                 if b_lo < b_hi:
                     at = (va, swap, seen, classified)
-                    mine = (alive, n_alive, tmp[wkr])
-                    S, R = scratch[wkr], rows[wkr]
-                    _composite_tile(out, at, sht, row_cols, sl, X, TA, V, L, S, R, b_lo, b_hi, mine)
+                    W = Scratch(scratch[wkr], rows[wkr], alive, n_alive, tmp[wkr])
+                    _composite_tile(out, at, sht, row_cols, sl, X, TA, V, L, W, b_lo, b_hi)
 
 
 @njit(parallel=True, cache=True, error_model="numpy")
-def _frame_interleaved(
-    out, va, swap, seen, classified, sht, row_cols, SI, SF, order, X, TA, V, LB, work
-):
-    """Composite slabs ``order`` into ``out`` lit by the interleaved light buffer (eqs. 16–20),
-    slab after slab: the slab's attenuation on the light plane (:func:`att_tile`), eq. (20)'s
-    factor (:func:`factor_row`), its tiles, then the buffers' update (:func:`end_row`), each a
-    parallel pass. ``LB = (T, I_cur, att_T, att_I, F, neg_ds, ratio, post, LD, LI)``: the
-    buffers and whole-plane scratch (:meth:`LightBuffers.planes`); ``work`` as
+def _frame_interleaved(out, va, seen, classified, sht, row_cols, slabs, X, TA, V, LB, work):
+    """Composite :data:`Slabs` ``slabs`` into ``out`` lit by the interleaved light buffer (eqs.
+    16–20), slab after slab: the slab's attenuation on the light plane (:func:`att_tile`), eq.
+    (20)'s factor (:func:`factor_row`), its tiles, then the buffers' update (:func:`end_row`),
+    each a parallel pass. ``LB = (T, I_cur, att_T, att_I, F, neg_ds, ratio, post, LD, LI)``: the
+    buffers and whole-plane scratch (:meth:`LightBuffers.planes`); the others as
     :func:`_frame_tiles`'."""
+    SI, SF, order = slabs
     T, I_cur, att_T, att_I, F, neg_ds, ratio, post, LD, LI = LB
     scratch, rows, alive, n_alive, tmp = work
+    swap = V.swap
     n_workers = scratch.shape[0]
     indirect = I_cur.shape[0] > 1
     for qi in range(order.size):
@@ -658,9 +677,8 @@ def _frame_interleaved(
                 b_lo = sl.lo + t * TILE
                 b_hi = min(b_lo + TILE, sl.hi)
                 at = (va, swap, seen, classified)
-                mine = (alive, n_alive, tmp[wkr])
-                S, R = scratch[wkr], rows[wkr]
-                _composite_tile(out, at, sht, row_cols, sl, X, TA, V, L, S, R, b_lo, b_hi, mine)
+                W = Scratch(scratch[wkr], rows[wkr], alive, n_alive, tmp[wkr])
+                _composite_tile(out, at, sht, row_cols, sl, X, TA, V, L, W, b_lo, b_hi)
         for wkr in prange(n_workers):
             for r in range(wkr, window[0], n_workers):
                 end_row(T, I_cur, att_T, att_I, origin, window, r, indirect)
@@ -796,12 +814,11 @@ def slab_args_at(SI: np.ndarray, SF: np.ndarray, q: int) -> SlabArgs | None:
 _PROGRESS_SLABS = 16
 
 
-def _work(workers: int, size: tuple[int, int], ni: int) -> tuple:
-    """The frame's preallocated scratch (see :func:`_frame_tiles`): every row starts with one
-    open run over the whole image."""
+def _work(workers: int, size: tuple[int, int], ni: int) -> WorkArgs:
+    """The frame's :data:`WorkArgs`: every row starts with one open run over the whole image."""
     alive = np.zeros((size[0], OPEN_RUNS, 2), dtype=np.int64)
     alive[:, 0, 1] = size[1]
-    return (
+    return WorkArgs(
         np.empty((workers, 9, TILE + 1, ni + 4), dtype=np.float32),
         np.empty((workers, 10, ni + 4), dtype=np.float32),
         alive,
@@ -815,14 +832,16 @@ _NO_TABLE = np.zeros(1, dtype=np.float32)
 
 
 def _source(vol, terms: ViewTerms, shaded: bool):
-    """What the compiled loops read the slabs from, and the view's shading table."""
+    """What the compiled loops read the slabs from, ``(va, seen, classified)``: the scalar
+    volume (held as :data:`ViewArgs`' ``swap`` says) or the classified volume's seen voxels;
+    then the view's shading table of normal codes."""
     if isinstance(vol, ClassifiedVolume):
         sht = _NO_TABLE
         if shaded:
             _c, to_light, to_viewer, n = terms.shading
             sht = shading_table(to_light, to_viewer, n)
-        return (_NO_SCALAR, False, seen_args(vol), True), sht
-    return (vol.v, bool(vol.swap), NO_SEEN, False), _NO_TABLE
+        return _NO_SCALAR, seen_args(vol), True, sht
+    return vol.v, NO_SEEN, False, _NO_TABLE
 
 
 def composite_fused(
@@ -855,19 +874,20 @@ def composite_fused(
     LI = _light_arg(terms.light.get("indirect") if terms.light else None, LD)
     SI, SF = slab_table(vol, terms, kappa, plane, model, light_plane if buffers else None)
     order = np.arange(kappa.size - 1, -1, -1) if model.from_behind else np.arange(kappa.size)
-    src, sht = _source(vol, terms, V.shaded)
+    src = _source(vol, terms, V.shaded)
     set_threads(threads)
     work = _work(numba.get_num_threads(), plane.size, vol.shape[2])
     step = _PROGRESS_SLABS if progress else max(order.size, 1)
     parts = [order[s : s + step] for s in range(0, order.size, step)]
     with LOCK:
         for part in tqdm(parts, desc="slices", disable=not progress, leave=False):
+            slabs = Slabs(SI, SF, part)
             if buffers is None:
                 L = LightArgs(DUMMY2, DUMMY2, *(np.int64(0),) * 4, *(np.float32(0),) * 2, LD, LI)
-                _frame_tiles(out, *src, sht, vol.row_cols, SI, SF, part, X, TA, V, L, work)
+                _frame_tiles(out, *src, vol.row_cols, slabs, X, TA, V, L, work)
             else:
                 att_T, att_I, F = buffers.planes()
                 LB = (buffers.T, buffers.I_cur, att_T, att_I, F, buffers.neg_ds, buffers.ratio)
                 LB += (bool(buffers.post), LD, LI)
-                _frame_interleaved(out, *src, sht, vol.row_cols, SI, SF, part, X, TA, V, LB, work)
+                _frame_interleaved(out, *src, vol.row_cols, slabs, X, TA, V, LB, work)
     return out
