@@ -245,19 +245,6 @@ def test_a_command_line_registers_its_own_command_in_full(argv, full, alone):
 # -- function size ---------------------------------------------------------------------------------
 MAX_FUNCTION_LINES = 100
 MAX_PARAMETERS = 12
-#: Functions over the limits, each with why it is still here. This list must only shrink: a
-#: function that comes under the limits leaves it (the test fails while it is listed), and no
-#: new one may join it.
-OVER_THE_LIMITS = {
-    # The classified engine's compiled kernels (issue 26) take the run-length encoding's arrays
-    # one by one (13-15 parameters); bundling them into the namedtuples the other kernels take
-    # is left to that issue's next step.
-    "ivrom/fused/slab.py:_decode_run",
-    "ivrom/fused/slab.py:_composite_row",
-    "ivrom/fused/slab.py:_composite_tile",
-    "ivrom/fused/slab.py:_frame_tiles",
-    "ivrom/fused/slab.py:_frame_interleaved",
-}
 
 
 def _functions():
@@ -280,10 +267,8 @@ def test_no_function_over_the_limits():
         for name, lines, params in _functions()
         if lines > MAX_FUNCTION_LINES or params > MAX_PARAMETERS
     }
-    new = {n: v for n, v in over.items() if n not in OVER_THE_LIMITS}
-    assert not new, f"over {MAX_FUNCTION_LINES} lines or {MAX_PARAMETERS} parameters: {new}"
-    fixed = OVER_THE_LIMITS - set(over)
-    assert not fixed, f"now within the limits, take them off OVER_THE_LIMITS: {sorted(fixed)}"
+    # No allow-list: a compiled kernel takes its many arrays in named tuples, as slab.py's do.
+    assert not over, f"over {MAX_FUNCTION_LINES} lines or {MAX_PARAMETERS} parameters: {over}"
 
 
 def test_the_size_check_sees_a_long_function():
