@@ -19,9 +19,9 @@ __all__ = ["COMMANDS", "add_experiment_command", "add_experiment_commands"]
 
 
 def _cmd_compare(args: argparse.Namespace) -> int:
-    from experiments.compare import compare, select_rows
-    from experiments.metrics_schema import validate_metrics_json
-    from experiments.report import find_convergence, write_report
+    from experiments.comparison.compare import compare, select_rows
+    from experiments.comparison.metrics_schema import validate_metrics_json
+    from experiments.comparison.report import find_convergence, write_report
     from ivrom.atomic import atomic_folder, check_output_folder, check_outputs, write_text_atomic
     from reference.cli import reference_settings
     from reference.context import ReferenceContext
@@ -64,7 +64,7 @@ _COMPARE_FILES = ("metrics.json", "reference.exr", "report.html", "report.md", "
 
 
 def _compare_description() -> str:
-    from experiments.compare import EXTRA_ROWS, ROWS
+    from experiments.comparison.compare import EXTRA_ROWS, ROWS
 
     lines = [
         "Render each row's IVROM model and score it against the Mitsuba estimator it approximates,",
@@ -98,7 +98,7 @@ def _mask_channel(channels: dict, path: Path, shape: tuple[int, ...]) -> Any:
     """The file's mask channel (``mask.Y``) as a boolean (H, W) array, or None without one."""
     import numpy as np
 
-    from experiments.metrics import MASK_CHANNEL
+    from experiments.comparison.metrics import MASK_CHANNEL
 
     if MASK_CHANNEL not in channels:
         return None
@@ -114,7 +114,7 @@ def _metrics_mask(args, ref_ch, test_ch, reference, test) -> tuple[Any, str]:
     """The pixels ``ivrom metrics`` scores and a phrase saying where they came from."""
     import numpy as np
 
-    from experiments.metrics import MASK_CHANNEL, medium_mask
+    from experiments.comparison.metrics import MASK_CHANNEL, medium_mask
     from ivrom.exr import read_exr
 
     if args.mask == "none":
@@ -167,8 +167,8 @@ def _metrics_budget(args: argparse.Namespace) -> None:
 
 
 def _cmd_metrics(args: argparse.Namespace) -> int:
-    from experiments.metric_registry import metric
-    from experiments.metrics import compute_floors, compute_metrics
+    from experiments.comparison.metric_registry import metric
+    from experiments.comparison.metrics import compute_floors, compute_metrics
     from ivrom.exr import read_exr, read_rgb
 
     _metrics_budget(args)
@@ -256,31 +256,31 @@ def add_compare_command(sub) -> None:
 
 
 def _add_converge_command(sub) -> None:
-    from experiments.converge import add_converge_command
+    from experiments.convergence.converge import add_converge_command
 
     add_converge_command(sub)
 
 
 def _add_sweep_commands(sub) -> None:
-    from experiments.sweep import add_sweep_commands
+    from experiments.studies.sweep import add_sweep_commands
 
     add_sweep_commands(sub)
 
 
 def _add_stress_command(sub) -> None:
-    from experiments.stress import add_stress_command
+    from experiments.checks.stress import add_stress_command
 
     add_stress_command(sub)
 
 
 def _add_heldout_command(sub) -> None:
-    from experiments.heldout import add_heldout_command
+    from experiments.studies.heldout import add_heldout_command
 
     add_heldout_command(sub)
 
 
 def _add_study_command(sub) -> None:
-    from experiments.study import add_study_command
+    from experiments.studies.study import add_study_command
 
     add_study_command(sub)
 
@@ -385,7 +385,7 @@ def add_regress_command(sub) -> None:
 
 def _bench_sections(text: str) -> tuple[str, ...]:
     """``--sections``: known section names, in the bench's order."""
-    from experiments.bench import SECTIONS
+    from experiments.performance.bench import SECTIONS
 
     names = {n.strip() for n in text.split(",") if n.strip()}
     unknown = sorted(names - set(SECTIONS))
@@ -398,7 +398,7 @@ def _bench_sections(text: str) -> tuple[str, ...]:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from experiments.bench import PRESETS, SECTIONS, run_bench, summary_lines
+    from experiments.performance.bench import PRESETS, SECTIONS, run_bench, summary_lines
     from reference.context import ReferenceContext
 
     cfg = PRESETS["quick" if args.quick else "full"]
@@ -416,7 +416,12 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _cmd_regress(args: argparse.Namespace) -> int:
-    from experiments.regress import default_baselines_dir, format_report, junit_xml, run_regress
+    from experiments.checks.regress import (
+        default_baselines_dir,
+        format_report,
+        junit_xml,
+        run_regress,
+    )
     from ivrom.atomic import write_text_atomic
     from reference.context import ReferenceContext
 
@@ -439,7 +444,7 @@ def _cmd_regress(args: argparse.Namespace) -> int:
 
 
 def add_calibrate_command(sub) -> None:
-    """Register ``calibrate`` (its work lives in :mod:`experiments.calibrate`)."""
+    """Register ``calibrate`` (its work lives in :mod:`experiments.studies.calibrate`)."""
     from reference.cli import add_reference_flags
 
     p = sub.add_parser(
@@ -478,7 +483,7 @@ def add_calibrate_command(sub) -> None:
 
 
 def _cmd_calibrate(args: argparse.Namespace) -> int:
-    from experiments.calibrate import (
+    from experiments.studies.calibrate import (
         CalibrationSettings,
         calibrate,
         default_views,

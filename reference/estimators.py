@@ -84,7 +84,7 @@ NO_ROULETTE = 2**31 - 1
 TRUNCATION_WEIGHT = 1e-4
 #: Scattering events of a camera path per unit of optical thickness τ, in a white slab that it
 #: leaves only through its faces: 2.39 at τ = 20 and 2.56 at τ = 200 in a random walk of 20 000
-#: head-on paths (experiments.white_slab.walk_scatterings). Diffusion theory gives
+#: head-on paths (experiments.checks.white_slab.walk_scatterings). Diffusion theory gives
 #: 1.5 (z0 + 0.71): a walk of steps of variance 2/3 per axis leaves [0, τ] from depth z after
 #: 1.5 z (τ − z) steps on average, z the first collision's extrapolated depth (z0 = 1). The work
 #: estimate takes 3 per unit of the medium's optical diameter, at least the slab's thickness.

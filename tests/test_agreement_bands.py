@@ -16,7 +16,7 @@ Every band is the sum of two derived parts, nothing tuned to pass:
   then (:func:`unresolved`);
 - the discretization error at the level used, measured: the level against the next one
   (``2m``), scaled as Richardson's first-order estimate of the distance to the continuum
-  (``experiments.converge.ASSUMED_ORDER``; an order above it only overestimates).
+  (``experiments.convergence.converge.ASSUMED_ORDER``; an order above it only overestimates).
 
 References are cached (``~/.cache/ivrom``): a warm run renders only IVROM.
 """
@@ -29,9 +29,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from experiments.converge import ASSUMED_ORDER
-from experiments.metrics import energy_ratio_stderr
-from experiments.stress import energy_bound
+from experiments.checks.stress import energy_bound
+from experiments.comparison.metrics import energy_ratio_stderr
+from experiments.convergence.converge import ASSUMED_ORDER
 from ivrom import load_scene, render
 from reference import ReferenceContext, ReferenceSettings, reference_cached
 
@@ -80,8 +80,8 @@ def unresolved(scene, spp: int, n_values: int) -> float:
     alarm (irradiance units/sr).
 
     A single-scattering sample (next-event estimation, delta tracking) carries at most
-    ``B = max E · p(θ) · max albedo`` (:func:`experiments.stress.energy_bound`), so a pixel of
-    mean μ gives a non-zero sample with probability ≥ μ/B and all ``spp`` miss with probability
+    ``B = max E · p(θ) · max albedo`` (:func:`experiments.checks.stress.energy_bound`), so a pixel
+    of mean μ gives a non-zero sample with probability ≥ μ/B and all ``spp`` miss with probability
     ≤ ``e^{−spp μ/B}``: below ``FALSE_ALARM / n_values`` for ``μ ≥ B ln(n_values/FALSE_ALARM)/spp``.
     """
     return energy_bound(scene, "direct") * math.log(n_values / FALSE_ALARM) / spp

@@ -332,7 +332,7 @@ NOT_A_MODEL = {
     # The scene format's [ivrom] table.
     ("ivrom/scene.py", "table == 'ivrom'"),
     # The bench's renderers: IVROM against its peers.
-    ("experiments/bench.py", "p['renderer'] == 'ivrom'"),
+    ("experiments/performance/bench.py", "p['renderer'] == 'ivrom'"),
 }
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments.bench import (
+from experiments.performance.bench import (
     PAPER_MODELS,
     PEER_MODELS,
     PRESETS,
@@ -96,7 +96,7 @@ def test_tiny_bench_times_its_peers_or_says_why_not(tiny_bench):
     if "skipped" in vtk:
         reason = vtk["skipped"]
         assert isinstance(reason, str) and reason.strip() and "\n" not in reason
-        from experiments.peers import vtk_missing
+        from experiments.performance.peers import vtk_missing
 
         # make test installs the peers extra (pip, everywhere) and Mesa's EGL (apt): a peer
         # that cannot run is an allowed skip only where apt-get is absent (tests/conftest.py).
@@ -124,15 +124,15 @@ def test_tiny_bench_times_its_peers_or_says_why_not(tiny_bench):
 
 
 def test_a_peer_that_cannot_run_is_skipped_with_its_reason(monkeypatch):
-    import experiments.peers as peers_mod
-    from experiments.bench import peers
+    import experiments.performance.peers as peers_mod
+    from experiments.performance.bench import peers
 
     monkeypatch.setattr(peers_mod, "vtk_missing", lambda: "vtk is not installed")
     assert peers(PRESETS["tiny"]) == {"vtk": {"skipped": "vtk is not installed"}}
 
 
 def test_a_peer_worker_that_dies_or_errs_fails_cleanly(monkeypatch):
-    from experiments.peers import PeerFailed, VtkPeer
+    from experiments.performance.peers import PeerFailed, VtkPeer
 
     peer = VtkPeer()
     with pytest.raises(PeerFailed, match="frame before setup"):
@@ -144,7 +144,7 @@ def test_a_peer_worker_that_dies_or_errs_fails_cleanly(monkeypatch):
     peer.kill()
     # A worker that exits at once (as one whose OpenGL crashes would) is a skip, not an error.
     monkeypatch.setattr(VtkPeer, "command", (sys.executable, "-c", "import sys; sys.exit(3)"))
-    from experiments.bench import _peers_child as peers_child
+    from experiments.performance.bench import _peers_child as peers_child
 
     params = {"shape": [12, 16, 16], "px": 16, "views": 1, "storage": "float16", "repeats": 1}
     skipped = peers_child(params)["vtk"]["skipped"]
@@ -186,7 +186,7 @@ def test_equal_error_time_interpolates_and_extrapolates():
 
 
 def test_mitsuba_time_uses_the_monotone_envelope_of_its_timings():
-    from experiments.bench import mitsuba_time_at
+    from experiments.performance.bench import mitsuba_time_at
 
     pts = [
         {"spp": 1, "seconds": 0.3, "relmse_excess": 1.0},

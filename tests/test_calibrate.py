@@ -10,7 +10,7 @@ import json
 
 import pytest
 
-from experiments.calibrate import (
+from experiments.studies.calibrate import (
     PARAMETERS,
     POST_KEY,
     CalibrationSettings,

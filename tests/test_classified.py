@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 from numba import njit
 
-from experiments.metrics import relmse
+from experiments.comparison.metrics import relmse
 from ivrom import load_scene, preparation, prepare, render
 from ivrom.classification import classify
 from ivrom.fused.classified import GRADIENT_LEVELS, SEEN, classify_axis, seen_voxels

@@ -12,9 +12,9 @@ import jsonschema
 import numpy as np
 import pytest
 
-from experiments.compare import ALL_ROW_NAMES, EXTRA_ROWS, ROWS, compare
-from experiments.metrics import MASK_CHANNEL
-from experiments.metrics_schema import metrics_schema
+from experiments.comparison.compare import ALL_ROW_NAMES, EXTRA_ROWS, ROWS, compare
+from experiments.comparison.metrics import MASK_CHANNEL
+from experiments.comparison.metrics_schema import metrics_schema
 from ivrom import load_scene
 from ivrom.cli import main
 from ivrom.exr import write_exr
@@ -313,7 +313,7 @@ def test_metrics_auto_mask_without_a_mask_channel_is_compares_here(compared, cap
 
 
 def test_metrics_mask_none_and_file(compared, capsys, tmp_path):
-    from experiments.metrics import compute_metrics
+    from experiments.comparison.metrics import compute_metrics
     from ivrom.exr import read_exr, read_rgb
 
     out, data = compared
@@ -359,7 +359,7 @@ def test_metrics_mask_none_and_file(compared, capsys, tmp_path):
 
 # -- the report ------------------------------------------------------------------------------
 def test_report_leads_with_the_verdict_of_its_numbers(compared):
-    from experiments.verdict import headline, verdicts
+    from experiments.comparison.verdict import headline, verdicts
 
     out, data = compared
     page = (out / "report.html").read_text()
@@ -439,7 +439,7 @@ def test_metrics_json_and_footer_carry_the_provenance(compared):
     ids=["capped", "albedo-1-capped", "unrecorded"],
 )
 def test_the_footer_states_the_truncation_bound_it_is_given(reference, text):
-    from experiments.report import _truncation_text
+    from experiments.comparison.report import _truncation_text
 
     assert _truncation_text(reference) == text
 
@@ -449,7 +449,7 @@ def test_report_shows_the_model_discretization_split_of_a_matching_converge_json
 ):
     """`ivrom converge` then `ivrom compare` of the same scene, side by side in results/: the
     report finds converge.json and shows its split; a different reference's is not used."""
-    from experiments.report import find_convergence
+    from experiments.comparison.report import find_convergence
 
     common = [a for item in TINY for a in ("--set", item)] + ["--rows", "shadow,direct"]
     common += ["--spp", "64", "--passes", "4", "--cache-dir", str(cache_dir)]

@@ -11,8 +11,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from experiments.compare import EXTRA_ROWS, ROWS
-from experiments.converge import MIN_ORDER
+from experiments.comparison.compare import EXTRA_ROWS, ROWS
+from experiments.convergence.converge import MIN_ORDER
 from ivrom import equations as eq
 from ivrom import load_scene, render
 from ivrom.classification import gradient

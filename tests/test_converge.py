@@ -10,9 +10,9 @@ import matplotlib.image
 import numpy as np
 import pytest
 
-from experiments.compare import ROWS
-from experiments.continuum import MIN_ORDER as MIN_IMAGE_ORDER
-from experiments.converge import (
+from experiments.comparison.compare import ROWS
+from experiments.convergence.continuum import MIN_ORDER as MIN_IMAGE_ORDER
+from experiments.convergence.converge import (
     QUANTITIES,
     check_levels,
     converge,

@@ -24,7 +24,7 @@ import math
 import numpy as np
 import pytest
 
-from experiments.slab_law import semi_infinite_multiple_only
+from experiments.checks.slab_law import semi_infinite_multiple_only
 from ivrom.diffusion import (
     BOUNDARY_A,
     DiffusionSettings,

@@ -55,8 +55,8 @@ def test_the_design_pages_model_example_is_the_whole_diff(tmp_path):
         "print(MODELS[-1], 'ambient' in INDIRECT_MODELS, r.image.max() > 0, not r.direct.any())\n"
         "print(message)\n"
         # The comparison gains its row, and the schema file (which names no rows) still holds.
-        "from experiments.compare import ALL_ROW_NAMES\n"
-        "from experiments.metrics_schema import metrics_schema, schema_text\n"
+        "from experiments.comparison.compare import ALL_ROW_NAMES\n"
+        "from experiments.comparison.metrics_schema import metrics_schema, schema_text\n"
         "from importlib import resources\n"
         "schema = metrics_schema()['properties']['rows']['items']['properties']\n"
         "file = (resources.files('experiments') / 'schemas' / 'metrics.schema.json').read_text()\n"

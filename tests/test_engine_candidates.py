@@ -1,13 +1,13 @@
-"""The DrJit engine candidate (:mod:`experiments.engine_candidates`) renders the fused engine's
-image, so that the bench's timing of the two compares like with like."""
+"""The DrJit engine candidate (:mod:`experiments.performance.engine_candidates`) renders the fused
+engine's image, so that the bench's timing of the two compares like with like."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from experiments.bench import summary_lines
-from experiments.engine_candidates import DrJitEngine, compare_engines, drjit_available
+from experiments.performance.bench import summary_lines
+from experiments.performance.engine_candidates import DrJitEngine, compare_engines, drjit_available
 from ivrom import load_scene, prepare, render
 
 # DrJit's LLVM backend needs Debian's libLLVM 19, which make test installs: an allowed skip only

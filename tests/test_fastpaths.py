@@ -14,7 +14,7 @@ import math
 import numpy as np
 import pytest
 
-from experiments.stress import energy_bound
+from experiments.checks.stress import energy_bound
 from ivrom import load_scene, prepare, render
 from ivrom.classification import (
     add_gradients,

@@ -11,7 +11,6 @@ import pytest
 from matplotlib.figure import Figure
 from PIL import Image
 
-from experiments.bench import scaling_figure, skipping_figure, time_vs_error_figure
 from experiments.figures import (
     DPI,
     MIN_FONT_PT,
@@ -20,7 +19,8 @@ from experiments.figures import (
     figure_style,
     save_figure,
 )
-from experiments.tracking import analyse, tracking_figure
+from experiments.performance.bench import scaling_figure, skipping_figure, time_vs_error_figure
+from experiments.studies.tracking import analyse, tracking_figure
 
 BENCH_JSON = Path(__file__).parent.parent / "docs" / "bench" / "bench.json"
 

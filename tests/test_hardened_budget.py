@@ -278,7 +278,7 @@ def test_a_dicom_series_claiming_huge_slices_is_refused_before_allocating(tmp_pa
     ],
 )
 def test_a_sweep_s_points_are_counted_before_they_are_listed(tmp_path, capsys, axes, mode, ok):
-    from experiments.sweep import load_sweep
+    from experiments.studies.sweep import load_sweep
 
     lines = ['base = "slab"', f'mode = "{mode}"', "[axes]"]
     lines += [f'"{k}" = {v}' for k, v in axes.items()]
@@ -610,7 +610,7 @@ def test_the_dashboard_binds_loopback_only(monkeypatch):
 
     import distributed
 
-    from experiments import sweep
+    from experiments.studies import sweep
 
     seen = {}
 

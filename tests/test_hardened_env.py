@@ -181,7 +181,7 @@ BAD_NUMBERS = st.sampled_from(
     bad=BAD_NUMBERS,
 )
 def test_a_baseline_that_would_disable_regress_is_bad_input(tmp_path, row, metric, field, bad):
-    from experiments.regress import SIGNED_METRICS, read_baseline
+    from experiments.checks.regress import SIGNED_METRICS, read_baseline
     from ivrom.errors import InputError
 
     source = Path(__file__).parent.parent / "experiments" / "baselines" / "default" / "slab.json"
@@ -257,12 +257,12 @@ def test_a_filesystem_error_while_writing_is_one_line_and_leaves_no_output(
 
 
 def test_an_oserror_of_the_file_system_anywhere_is_one_line(tmp_path, capsys, monkeypatch):
-    import experiments.report
+    import experiments.comparison.report
 
     def full(*a, **k):
         raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "x.png"))
 
-    monkeypatch.setattr(experiments.report, "write_report", full)
+    monkeypatch.setattr(experiments.comparison.report, "write_report", full)
     argv = ["compare", "slab", "--rows", "shadow", *SMALL, "--spp", "8", "--passes", "4"]
     argv += ["--variant", VARIANT, "--cache-dir", str(tmp_path / "c"), "--out", str(tmp_path / "o")]
     assert main(argv) == 2
@@ -488,8 +488,8 @@ def test_a_non_utf8_volume_name_hashes_and_renders(tmp_path, capsys):
 
 # -- heldout and the sweep's base folder ------------------------------------------------------
 def test_heldout_resolves_a_sweep_s_relative_volume_where_its_base_scene_was(tmp_path, monkeypatch):
-    from experiments.heldout import sweep_base_scene
-    from experiments.sweep import load_sweep
+    from experiments.studies.heldout import sweep_base_scene
+    from experiments.studies.sweep import load_sweep
 
     (tmp_path / "data").mkdir()
     np.save(tmp_path / "data" / "v.npy", np.ones((4, 5, 6), np.float32))
@@ -508,7 +508,7 @@ def test_heldout_resolves_a_sweep_s_relative_volume_where_its_base_scene_was(tmp
 def test_a_closing_cluster_is_quiet_and_the_levels_come_back():
     import logging
 
-    from experiments.sweep import _SHUTDOWN_LOGGERS, _quiet_shutdown
+    from experiments.studies.sweep import _SHUTDOWN_LOGGERS, _quiet_shutdown
 
     class NoWorkers:
         def run(self, fn):

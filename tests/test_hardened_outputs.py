@@ -17,7 +17,7 @@ import pytest
 from hardened import one_line_error as _one_line_error
 from test_sweep import sweep_file
 
-from experiments.sweep_results import LOCK_FILE, lock_sweep_folder
+from experiments.studies.sweep_results import LOCK_FILE, lock_sweep_folder
 from ivrom.cli import main
 
 VARIANT = "llvm_ad_rgb"
@@ -300,12 +300,12 @@ def _old_results(folder: Path) -> None:
 def test_a_compare_that_fails_leaves_its_existing_folder_as_it_was(
     tmp_path, capsys, monkeypatch, compare_cache, how
 ):
-    import experiments.report
+    import experiments.comparison.report
 
     out = tmp_path / "out"
     _old_results(out)
     before = _snapshot(out)
-    real = experiments.report.write_report
+    real = experiments.comparison.report.write_report
 
     def fails_midway(comparison, folder, **kw):
         real(comparison, folder, **kw)  # every EXR, panel and report written, then:
@@ -315,7 +315,7 @@ def test_a_compare_that_fails_leaves_its_existing_folder_as_it_was(
             os.kill(os.getpid(), signal.SIGTERM)
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(experiments.report, "write_report", fails_midway)
+    monkeypatch.setattr(experiments.comparison.report, "write_report", fails_midway)
     argv = ["compare", *COMPARE, "--out", str(out), "--cache-dir", str(compare_cache)]
     # A full disk is the file system's refusal: one line, exit 2 (issue 28).
     expected = {"interrupt": 130, "sigterm": 128 + signal.SIGTERM, "error": 2}
@@ -357,7 +357,7 @@ def test_a_second_sweep_on_one_folder_is_refused_naming_the_holder(tmp_path, cap
         [
             sys.executable,
             "-c",
-            "import sys; from experiments.sweep_results import lock_sweep_folder\n"
+            "import sys; from experiments.studies.sweep_results import lock_sweep_folder\n"
             f"with lock_sweep_folder({str(out)!r}):\n"
             "    print('locked', flush=True); sys.stdin.read()",
         ],

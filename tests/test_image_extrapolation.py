@@ -1,4 +1,5 @@
-"""experiments.continuum: the continuum image and the split of a row's error in image space.
+"""experiments.convergence.continuum: the continuum image and the split of a row's error in image
+space.
 
 Each check builds image sequences whose limit is known (``I_m = I∞ + C·m^(−p)`` with chosen
 ``I∞``, ``C``, ``p``), so the extrapolation is held to the answer, not to its own formula.
@@ -12,7 +13,8 @@ import math
 import numpy as np
 import pytest
 
-from experiments.continuum import (
+from experiments.comparison.metrics import energy_ratio, relmse
+from experiments.convergence.continuum import (
     ASSUMED_ORDER,
     MIN_ORDER,
     extrapolate_images,
@@ -20,7 +22,6 @@ from experiments.continuum import (
     relative_weights,
     split_error,
 )
-from experiments.metrics import energy_ratio, relmse
 from ivrom.errors import InputError
 
 #: float64 algebra on images of order 1 (float32 storage of the continuum: 2⁻²⁴ relative).

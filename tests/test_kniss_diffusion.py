@@ -21,7 +21,7 @@ import math
 import numpy as np
 import pytest
 
-from experiments.slab_law import semi_infinite_multiple_only
+from experiments.checks.slab_law import semi_infinite_multiple_only
 from ivrom.errors import InputError
 from ivrom.kniss_diffusion import KnissDiffusionSettings, kniss_diffusion_light_volume, sigma_eff
 

@@ -11,10 +11,10 @@ import jsonschema
 import numpy as np
 import pytest
 
-from experiments import metric_registry, metrics
-from experiments.compare import ALL_ROW_NAMES, EXTRA_ROWS, ROWS
-from experiments.converge import converge_schema
-from experiments.metric_registry import (
+from experiments.checks.regress import TOLERANCES, check_metric
+from experiments.comparison import metric_registry, metrics
+from experiments.comparison.compare import ALL_ROW_NAMES, EXTRA_ROWS, ROWS
+from experiments.comparison.metric_registry import (
     CHECKED_METRICS,
     FLOOR_KEYS,
     METRIC_KEYS,
@@ -23,10 +23,10 @@ from experiments.metric_registry import (
     Metric,
     badness,
 )
-from experiments.metrics_schema import metrics_schema, schema_text
-from experiments.regress import TOLERANCES, check_metric
-from experiments.report import TABLE_COLUMNS
-from experiments.verdict import best_of
+from experiments.comparison.metrics_schema import metrics_schema, schema_text
+from experiments.comparison.report import TABLE_COLUMNS
+from experiments.comparison.verdict import best_of
+from experiments.convergence.converge import converge_schema
 
 
 def _schema_file(name: str) -> str:
@@ -34,7 +34,8 @@ def _schema_file(name: str) -> str:
 
 
 def test_the_schema_file_is_the_generated_schema():
-    # Regenerate: python -m experiments.metrics_schema > experiments/schemas/metrics.schema.json
+    # Regenerate:
+    # python -m experiments.comparison.metrics_schema > experiments/schemas/metrics.schema.json
     assert _schema_file("metrics.schema.json") == schema_text()
 
 
@@ -235,14 +236,19 @@ def test_the_worked_example_of_adding_a_metric_is_all_it_takes():
     import sys
 
     added = _worked_example()
-    assert set(added) == {"experiments/metric_registry.py", "experiments/metrics.py"}
+    assert set(added) == {
+        "experiments/comparison/metric_registry.py",
+        "experiments/comparison/metrics.py",
+    }
     code = f"""
 import textwrap
 import numpy as np
-from experiments import metric_registry, metrics
-record = eval(textwrap.dedent({added["experiments/metric_registry.py"]!r}).strip().rstrip(","),
-              vars(metric_registry))
-exec(textwrap.dedent({added["experiments/metrics.py"]!r}), vars(metrics))
+from experiments.comparison import metric_registry, metrics
+record = eval(
+    textwrap.dedent({added["experiments/comparison/metric_registry.py"]!r}).strip().rstrip(","),
+    vars(metric_registry),
+)
+exec(textwrap.dedent({added["experiments/comparison/metrics.py"]!r}), vars(metrics))
 metrics.METRICS = (*metric_registry.METRICS, record)
 metrics._check_registry()
 rng = np.random.default_rng(0)

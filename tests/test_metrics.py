@@ -1,4 +1,5 @@
-"""Tests of experiments.metrics: hand-computed values, invariances, noise floors, bad input."""
+"""Tests of experiments.comparison.metrics: hand-computed values, invariances, noise floors, bad
+input."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from experiments import metrics
+from experiments.comparison import metrics
 from ivrom.errors import InputError
 
 # Through metrics, which configures FLIP's OpenMP runtime before loading it.

@@ -194,10 +194,10 @@ def test_a_light_field_model_needs_only_its_record(monkeypatch, overrides):
 
 
 def test_experiments_read_the_registry():
-    from experiments.compare import EXTRA_ROWS
-    from experiments.heldout import _FIXED, MODEL_PARAMETERS
-    from experiments.tracking import PARTS
-    from experiments.verdict import SUBJECTS
+    from experiments.comparison.compare import EXTRA_ROWS
+    from experiments.comparison.verdict import SUBJECTS
+    from experiments.studies.heldout import _FIXED, MODEL_PARAMETERS
+    from experiments.studies.tracking import PARTS
 
     # What each listed by hand before the registry comes first, a model added since after it.
     assert [(r.name, r.ivrom_model, r.reference_estimator) for r in EXTRA_ROWS][:2] == [
@@ -234,7 +234,7 @@ def test_experiments_read_the_registry():
 
 @pytest.mark.parametrize("w_direct", [0.0, 1.0])
 def test_the_energy_bounds_are_the_stress_table(w_direct):
-    from experiments.stress import energy_bound
+    from experiments.checks.stress import energy_bound
     from ivrom.equations import oz_octave_weights
     from ivrom.phase import cos_scattering_angle, phase_value
 
@@ -294,7 +294,7 @@ def test_a_light_field_is_reused_across_views_unless_it_depends_on_the_view(
 
 
 def test_a_record_renders_before_it_is_registered():
-    # experiments/transport_models.py measures a model's field through its record this way.
+    # experiments/checks/transport_models.py measures a model's field through its record this way.
     scene = _small("ivrom.engine='numpy'")
     assert UNIFORM.name not in REGISTRY
     r = render(scene, UNIFORM)

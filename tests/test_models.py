@@ -2,8 +2,8 @@
 (Wrenninge et al. 2013): the NumPy engine held to :mod:`ivrom.equations`, the equations to the
 transport they approximate, and each model's limits.
 
-The generic checks (finite, non-negative, within :func:`experiments.stress.energy_bound`, linear
-in the irradiance, black without extinction or light) run on every model of
+The generic checks (finite, non-negative, within :func:`experiments.checks.stress.energy_bound`,
+linear in the irradiance, black without extinction or light) run on every model of
 :data:`ivrom.render.MODELS` in tests/test_properties.py and tests/test_stress.py, these two
 included; here are the checks particular to them.
 
@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from experiments.stress import energy_bound
+from experiments.checks.stress import energy_bound
 from ivrom import equations as eq
 from ivrom import load_scene, render
 from ivrom.engine import engine_for
@@ -233,7 +233,7 @@ def test_bad_model_parameters_are_refused():
 
 # -- the rows, the sweep file and the held-out check --------------------------------------------
 def test_the_alternatives_are_opt_in_rows():
-    from experiments.compare import ROWS, select_rows
+    from experiments.comparison.compare import ROWS, select_rows
 
     assert "kniss" not in {r.name for r in ROWS} and "oz" not in {r.name for r in ROWS}
     rows = select_rows(["oz", "indirect", "kniss"])
@@ -244,7 +244,7 @@ def test_the_alternatives_are_opt_in_rows():
 def test_a_sweep_file_names_its_opt_in_rows(tmp_path, capsys):
     from pathlib import Path
 
-    from experiments.sweep import load_sweep
+    from experiments.studies.sweep import load_sweep
     from ivrom.cli import main
     from ivrom.errors import InputError
 
@@ -261,7 +261,7 @@ def test_a_sweep_file_names_its_opt_in_rows(tmp_path, capsys):
 
 
 def test_compare_scores_the_opt_in_rows_against_multiple_only(tmp_path):
-    from experiments.compare import compare
+    from experiments.comparison.compare import compare
     from reference import ReferenceContext, ReferenceSettings
 
     scene = load_scene("slab", ["volume.shape=[16,16,16]", "camera.width=16", "camera.height=16"])
@@ -286,7 +286,7 @@ def test_compare_scores_the_opt_in_rows_against_multiple_only(tmp_path):
 
 
 def test_tracking_numbers_of_a_known_power_law():
-    from experiments.heldout import tracking_numbers
+    from experiments.studies.heldout import tracking_numbers
 
     e_ref = np.geomspace(1e-3, 1.0, 9)
     t = tracking_numbers(2.0 * e_ref**0.5, e_ref)

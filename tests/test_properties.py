@@ -14,7 +14,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from experiments.stress import energy_bound
+from experiments.checks.stress import energy_bound
 from ivrom.phase import cos_scattering_angle, phase_value
 from ivrom.render import MODELS, render
 from ivrom.scene import Scene, scene_from_dict

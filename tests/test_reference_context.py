@@ -8,12 +8,12 @@ from pathlib import Path
 
 import pytest
 
-from experiments.bench import run_bench
-from experiments.calibrate import calibrate, score_views
-from experiments.compare import compare
-from experiments.heldout import heldout
-from experiments.regress import measure_case, run_regress
-from experiments.sweep import run_point, run_sweep
+from experiments.checks.regress import measure_case, run_regress
+from experiments.comparison.compare import compare
+from experiments.performance.bench import run_bench
+from experiments.studies.calibrate import calibrate, score_views
+from experiments.studies.heldout import heldout
+from experiments.studies.sweep import run_point, run_sweep
 from ivrom.cli import _parser
 from reference import ReferenceContext, reference_cached
 

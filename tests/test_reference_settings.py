@@ -13,9 +13,9 @@ import math
 
 import pytest
 
-from experiments.calibrate import CalibrationSettings, View, score_views
-from experiments.compare import compare
-from experiments.converge import converge
+from experiments.comparison.compare import compare
+from experiments.convergence.converge import converge
+from experiments.studies.calibrate import CalibrationSettings, View, score_views
 from ivrom.cli import main
 from ivrom.errors import InputError
 from ivrom.scene import ReferenceTable, Scene, load_scene

@@ -9,7 +9,7 @@ from xml.etree import ElementTree
 
 import pytest
 
-from experiments.regress import (
+from experiments.checks.regress import (
     TOLERANCES,
     baseline_for_comparison,
     check_metric,

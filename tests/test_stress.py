@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-import experiments.stress as stress
+import experiments.checks.stress as stress
 from ivrom.cli import main
 
 

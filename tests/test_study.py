@@ -1,5 +1,5 @@
-"""The study suite (issue 25, ``experiments/study.py``): its scoring on synthetic records with
-known answers, the leave-one-family-out fit on a constructed case, the families as scenes, the
+"""The study suite (issue 25, ``experiments/studies/study.py``): its scoring on synthetic records
+with known answers, the leave-one-family-out fit on a constructed case, the families as scenes, the
 generators they add, and a small quick run end to end."""
 
 from __future__ import annotations
@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 from hardened import one_line_error
 
-from experiments import study
-from experiments.metrics import compute_metrics
-from experiments.sweep import (
+from experiments.comparison.metrics import compute_metrics
+from experiments.studies import study
+from experiments.studies.sweep import (
     RESULTS_FILE,
     SPEC_FILE,
     load_sweep,

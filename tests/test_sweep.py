@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments.compare import ROW_NAMES
-from experiments.sweep import (
+from experiments.comparison.compare import ROW_NAMES
+from experiments.studies.sweep import (
     RESULTS_FILE,
     SPEC_FILE,
     load_sweep,
@@ -25,7 +25,7 @@ from experiments.sweep import (
     read_results,
     run_sweep,
 )
-from experiments.tracking import analyse, plot_tracking
+from experiments.studies.tracking import analyse, plot_tracking
 from ivrom.cli import main
 from ivrom.errors import InputError
 from ivrom.exr import read_exr

@@ -151,7 +151,7 @@ H_EQUATION_RTOL = 1e-10
 @pytest.mark.parametrize("omega", [0.5, 0.99, 1.0])
 def test_h_function_solves_the_h_equation(omega):
     # H(μ) = 1 + (ω/2) μ H(μ) ∫₀¹ H(μ') / (μ + μ') dμ' (Chandrasekhar 1960, §39), which the
-    # integral form of experiments/slab_law.py does not use.
+    # integral form of experiments/checks/slab_law.py does not use.
     from scipy.integrate import quad
 
     H = chandrasekhar_h(omega)
@@ -165,7 +165,7 @@ def test_h_function_solves_the_h_equation(omega):
 
 
 #: Adding–doubling's own error: its quadrature and start layer move it by ≤ 3e-8 up to
-#: τ = 5000 (experiments/slab_law.py), and the fluxes sum the same rounding.
+#: τ = 5000 (experiments/checks/slab_law.py), and the fluxes sum the same rounding.
 SLAB_RTOL = 1e-7
 
 

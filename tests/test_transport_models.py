@@ -1,5 +1,5 @@
-"""The measurement path of experiments/transport_models.py: a new model's field composited by the
-renderer's ``kniss`` path is ``E · Σ albedo · J · α_v · T_v`` along the view, with no phase
+"""The measurement path of experiments/checks/transport_models.py: a new model's field composited by
+the renderer's ``kniss`` path is ``E · Σ albedo · J · α_v · T_v`` along the view, with no phase
 function (docs/models.md). On the head-on slab the view's slabs are the voxels, so the sum over
 one column of voxels is the pixel's value to float32 rounding (``F32`` = 2⁻²⁰, 8 ulp)."""
 
@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from experiments.transport_models import SLAB_SETTINGS, field, render_field
+from experiments.checks.transport_models import SLAB_SETTINGS, field, render_field
 from ivrom import load_scene
 from ivrom.preparation import prepare
 

@@ -1,5 +1,5 @@
-"""The report's verdict (experiments.verdict) on synthetic metric tables: which row is best, by
-how much, whether beyond the noise floor, and the energy readings."""
+"""The report's verdict (experiments.comparison.verdict) on synthetic metric tables: which row is
+best, by how much, whether beyond the noise floor, and the energy readings."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import itertools
 import numpy as np
 import pytest
 
-from experiments.compare import EXTRA_ROWS, ROWS
-from experiments.verdict import (
+from experiments.comparison.compare import EXTRA_ROWS, ROWS
+from experiments.comparison.verdict import (
     ESTIMATOR_ORDER,
     RESOLVED_FACTOR,
     SUBJECTS,

@@ -15,7 +15,7 @@ import numpy as np
 
 # The H-function law and the finite slab's adding–doubling live with the tracking study's
 # closed-form row, which uses the former, and the white-slab study, which uses both.
-from experiments.slab_law import (
+from experiments.checks.slab_law import (
     chandrasekhar_h,
     finite_slab,
     finite_slab_reflectance,

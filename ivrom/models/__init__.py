@@ -52,7 +52,8 @@ INDIRECT_MODELS: tuple[str, ...] = tuple(n for n, m in REGISTRY.items() if m.ind
 
 def get_model(name: str | Model) -> Model:
     """The registered model ``name`` (a :class:`Model` itself is returned as it is: a record
-    can be rendered before it is registered, as experiments/transport_models.py measures one).
+    can be rendered before it is registered, as experiments/checks/transport_models.py measures
+    one).
 
     Raises
     ------

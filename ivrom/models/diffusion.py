@@ -67,7 +67,7 @@ def indirect_bound(scene, cos_theta: float) -> float:
     ``φ ≤ 4E``: where nothing is absorbed, the partial currents in and out of the lit face are
     both ``E`` and diffusion's fluence there is ``2 (J₊ + J₋) = 4E``, the most it reaches
     (absorption and leakage only lower it); ``J = φ / (4π)``, emitted with at most the ray's
-    opacity. A bound for the solver's sanity (experiments/stress.py), not a proof for every
+    opacity. A bound for the solver's sanity (experiments/checks/stress.py), not a proof for every
     heterogeneous medium."""
     from ivrom.phase import phase_value
 

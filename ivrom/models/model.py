@@ -21,7 +21,7 @@ from ivrom.errors import InputError
 
 __all__ = ["FitRange", "Model", "Setting", "per_unit_phase"]
 
-#: How a fit's unit interval maps onto a range (:class:`experiments.calibrate.Parameter`).
+#: How a fit's unit interval maps onto a range (:class:`experiments.studies.calibrate.Parameter`).
 SCALES = ("linear", "log", "log1p")
 
 
@@ -36,7 +36,7 @@ class FitRange:
     lower, upper : float
         The search range, in the key's units (inside the key's valid range).
     scale : str
-        One of :data:`SCALES` (:class:`experiments.calibrate.Parameter` says how each maps).
+        One of :data:`SCALES` (:class:`experiments.studies.calibrate.Parameter` says how each maps).
     """
 
     key: str
@@ -112,7 +112,7 @@ class Model:
     citation : str
         Where its equations are from (``Li et al. 2008, eqs. (8)–(11), (16)–(18)``).
     subject : str
-        How a sentence names its image (experiments/verdict.py), e.g. ``the oz octaves``.
+        How a sentence names its image (experiments/comparison/verdict.py), e.g. ``the oz octaves``.
     lit : bool
         It reads the direct light's optical depth (the light buffer or volume's shadow).
     shaded : bool
@@ -147,7 +147,7 @@ class Model:
         model's indirect term is neither IVROM's buffer nor a light field.
     indirect_bound : callable, optional
         ``indirect_bound(scene, cos_theta) -> float``: the most its indirect term may give, in
-        units of ``B`` (experiments/stress.py); default 1 for a model with an indirect term.
+        units of ``B`` (experiments/checks/stress.py); default 1 for a model with an indirect term.
     """
 
     name: str
@@ -194,7 +194,7 @@ class Model:
 
     def energy_factor(self, scene, cos_theta: float) -> float:
         """The most radiance it may give, in units of ``B = max(E) p(θ) max(albedo)``
-        (experiments/stress.py): its direct term's (1; 2 when shaded, eq. 8's
+        (experiments/checks/stress.py): its direct term's (1; 2 when shaded, eq. 8's
         ``p_D = |N·ω'| + |N·h|^n`` reaching 2) plus its indirect term's."""
         direct = 0.0
         if self.direct:

@@ -37,7 +37,7 @@ import colour
 import numpy as np
 from scipy import ndimage
 
-from experiments.metric_registry import FLOOR_KEYS, METRIC_KEYS, METRICS
+from experiments.comparison.metric_registry import FLOOR_KEYS, METRIC_KEYS, METRICS
 from ivrom.errors import InputError
 
 # FLIP's bundled libgomp keeps idle threads spinning by default; on a busy machine they starve
@@ -259,10 +259,10 @@ def _reference_mean(r: np.ndarray, m: np.ndarray) -> float:
 # The metrics. Each is one function of checked float64 arrays ``r``, ``x`` (H, W, 3), mask ``m``
 # (H, W) and, for those that need it, the reference's stderr ``s`` (H, W, 3); ``@_metric`` makes
 # it the public function of that name (which checks its arguments first) and registers it as
-# the function of its records in experiments.metric_registry.
+# the function of its records in experiments.comparison.metric_registry.
 
-#: The function of each record of :data:`~experiments.metric_registry.METRICS` that has one
-#: (filled by :func:`_metric`): the function on checked arrays, and which item of the tuple it
+#: The function of each record of :data:`~experiments.comparison.metric_registry.METRICS` that has
+#: one (filled by :func:`_metric`): the function on checked arrays, and which item of the tuple it
 #: returns is the record's value (None: the value itself).
 _FUNCTIONS: dict[str, tuple[Callable[..., Any], int | None]] = {}
 
@@ -1075,9 +1075,10 @@ def compute_floors(
     """Noise floors of the :func:`compute_metrics` metrics, from one shared set of draws.
 
     See :func:`noise_floor` for the estimator; passes are used when given, else the stderr.
-    The metrics with a floor are those of :data:`~experiments.metric_registry.FLOOR_KEYS`;
-    ``energy_ratio`` (1 for a perfect image in expectation) and the values about the reference's
-    noise (``relmse_floor``, ``relmse_corrected``, ``energy_ratio_stderr``) have none.
+    The metrics with a floor are those of
+    :data:`~experiments.comparison.metric_registry.FLOOR_KEYS`; ``energy_ratio`` (1 for a perfect
+    image in expectation) and the values about the reference's noise (``relmse_floor``,
+    ``relmse_corrected``, ``energy_ratio_stderr``) have none.
 
     Parameters
     ----------
@@ -1194,7 +1195,7 @@ def _check_registry() -> None:
         registered = record.key in _FUNCTIONS
         if registered == (record.floor_of is not None):
             raise RuntimeError(
-                f"metric {record.key!r} needs one function in experiments.metrics "
+                f"metric {record.key!r} needs one function in experiments.comparison.metrics "
                 "(@_metric) or a floor_of, not both or neither"
             )
         if registered:
@@ -1208,7 +1209,9 @@ def _check_registry() -> None:
             raise RuntimeError(f"metric {record.key!r}: a modelled floor needs its closed form")
     extra = sorted(set(_FUNCTIONS) - {record.key for record in METRICS})
     if extra:
-        raise RuntimeError(f"experiments.metrics registers {extra[0]!r}, which has no record")
+        raise RuntimeError(
+            f"experiments.comparison.metrics registers {extra[0]!r}, which has no record"
+        )
 
 
 _check_registry()

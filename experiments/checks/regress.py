@@ -10,13 +10,13 @@ A *suite* is a folder ``<baselines>/<suite>/``. Each *case* in it is two files:
   each seed's value and the metric's noise floor; per row the SHA-256 of the IVROM image; the
   scene's TOML; provenance (versions, Mitsuba variant, commit, date).
 
-A check re-runs :func:`experiments.compare.compare` with the baseline's seeds and, where it works
-here, its Mitsuba variant, so that unchanged code reproduces every value exactly (the references
-are bit-identical, from the cache or rendered again, and IVROM is deterministic), and compares
-each metric's new mean with the stored one under ``max(k·σ, rtol·|baseline|, atol)`` (each
-metric's :class:`~experiments.metric_registry.Tolerance`, in its record of
-:mod:`experiments.metric_registry` with the reasons for k and rtol). Out of tolerance in either
-direction fails: worse is a regression, better is a change that must be acknowledged with
+A check re-runs :func:`experiments.comparison.compare.compare` with the baseline's seeds and, where
+it works here, its Mitsuba variant, so that unchanged code reproduces every value exactly (the
+references are bit-identical, from the cache or rendered again, and IVROM is deterministic), and
+compares each metric's new mean with the stored one under ``max(k·σ, rtol·|baseline|, atol)`` (each
+metric's :class:`~experiments.comparison.metric_registry.Tolerance`, in its record of
+:mod:`experiments.comparison.metric_registry` with the reasons for k and rtol). Out of tolerance in
+either direction fails: worse is a regression, better is a change that must be acknowledged with
 ``--update``.
 
 Changes of the IVROM image hash, of the scene against the baseline's, of the variant or of
@@ -39,8 +39,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from experiments import metric_registry
-from experiments.metric_registry import CHECKED_METRICS, METRICS, Tolerance, badness
+from experiments.comparison import metric_registry
+from experiments.comparison.metric_registry import CHECKED_METRICS, METRICS, Tolerance, badness
 from ivrom.errors import InputError
 from ivrom.fingerprint import volume_digest
 from ivrom.scene import Scene, load_scene, scene_from_dict
@@ -82,14 +82,15 @@ DEFAULT_SUITE = "default"
 VOLATILE_PROVENANCE = ("commit", "created")
 
 
-#: The tolerance rule of every checked metric (the records of :mod:`experiments.metric_registry`
-#: with one; why the numbers are what they are is written beside ``SEED_NOISE`` there).
+#: The tolerance rule of every checked metric (the records of
+#: :mod:`experiments.comparison.metric_registry` with one; why the numbers are what they are is
+#: written beside ``SEED_NOISE`` there).
 TOLERANCES: dict[str, Tolerance] = {m.key: m.tolerance for m in METRICS if m.tolerance is not None}
 
 
 def default_baselines_dir() -> Path:
     """``experiments/baselines``, the folder of the shipped suites."""
-    return Path(__file__).resolve().parent / "baselines"
+    return Path(__file__).resolve().parent.parent / "baselines"
 
 
 # --------------------------------------------------------------------------------------------
@@ -107,7 +108,7 @@ class CaseSettings:
     seeds : tuple of int
         The K reference seeds; K ≥ 2 so that σ exists (3–4 recommended).
     rows : tuple of str
-        Row names of :data:`experiments.compare.ROWS`, in the table's order.
+        Row names of :data:`experiments.comparison.compare.ROWS`, in the table's order.
     """
 
     spp: int
@@ -172,7 +173,7 @@ def load_case(path: str | Path) -> Case:
     InputError
         Unreadable or malformed file, unknown keys, bad values, an invalid scene.
     """
-    from experiments.compare import select_rows
+    from experiments.comparison.compare import select_rows
 
     path = Path(path)
     where = f"case file {path}"
@@ -286,7 +287,8 @@ def measure_case(
     overrides : sequence of str
         Extra ``--set`` items applied to the case's scene (to see what a change does).
     context : ReferenceContext, optional
-        Passed to :func:`experiments.compare.compare`, without progress (many references).
+        Passed to :func:`experiments.comparison.compare.compare`, without progress (many
+        references).
 
     Returns
     -------
@@ -294,7 +296,7 @@ def measure_case(
         ``{"rows": {row: {...}}, "variant": str, "versions": dict, "image_consistent": bool}``,
         rows as stored in a baseline.
     """
-    from experiments.compare import compare
+    from experiments.comparison.compare import compare
     from reference.context import ReferenceContext
     from reference.settings import ReferenceSettings
 

@@ -1,16 +1,18 @@
 """What each metric of ``ivrom compare`` is, written once: one :class:`Metric` record per key.
 
-Everything that reads a metric by name reads it here: :func:`experiments.metrics.compute_metrics`
-(which key, in which order, which need the reference's stderr, which is whose noise floor),
-:mod:`experiments.verdict` (which way is better), :mod:`experiments.regress` (the tolerance rule
-of each checked metric), :mod:`experiments.report` (the table's columns) and the JSON Schema of
-``metrics.json`` (:mod:`experiments.metrics_schema`: type, range, nullability). How a metric is
-computed is its function in :mod:`experiments.metrics`, registered under the record's key there.
+Everything that reads a metric by name reads it here:
+:func:`experiments.comparison.metrics.compute_metrics` (which key, in which order, which need the
+reference's stderr, which is whose noise floor), :mod:`experiments.comparison.verdict`
+(which way is better), :mod:`experiments.checks.regress` (the tolerance rule of each checked
+metric), :mod:`experiments.comparison.report` (the table's columns) and the JSON Schema of
+``metrics.json`` (:mod:`experiments.comparison.metrics_schema`: type, range, nullability). How a
+metric is computed is its function in :mod:`experiments.comparison.metrics`, registered under
+the record's key there.
 
 This module imports nothing beyond the standard library, so that reading a record costs nothing.
 
-Adding a metric: one record below, and its function in :mod:`experiments.metrics` decorated
-with ``@_metric("KEY")`` (docs/design.md §9 shows the whole diff).
+Adding a metric: one record below, and its function in :mod:`experiments.comparison.metrics`
+decorated with ``@_metric("KEY")`` (docs/design.md §9 shows the whole diff).
 """
 
 from __future__ import annotations
@@ -38,8 +40,8 @@ __all__ = [
 Direction = Literal["lower", "higher", "one"]
 #: How a metric's noise floor (its value for a perfect image, given the reference's noise) is
 #: estimated: ``"drawn"``, the mean of the metric over synthetic noisy copies of the reference
-#: (:func:`experiments.metrics.noise_floor`); ``"modelled"``, in closed form from the noise's
-#: windowed statistics (SSIM, whose covariance term would read shared noise as structure).
+#: (:func:`experiments.comparison.metrics.noise_floor`); ``"modelled"``, in closed form from the
+#: noise's windowed statistics (SSIM, whose covariance term would read shared noise as structure).
 Floor = Literal["drawn", "modelled"]
 
 #: The report's sign for each direction.
@@ -107,9 +109,10 @@ class Metric:
     Attributes
     ----------
     key : str
-        The key in ``metrics.json``'s ``metrics``, in :func:`~experiments.metrics.compute_metrics`'s
-        result and in the regression baselines; also the name of the function in
-        :mod:`experiments.metrics` that computes it, where there is one of that name.
+        The key in ``metrics.json``'s ``metrics``, in
+        :func:`~experiments.comparison.metrics.compute_metrics`'s result and in the regression
+        baselines; also the name of the function in
+        :mod:`experiments.comparison.metrics` that computes it, where there is one of that name.
     title : str
         How the report and the verdict name it.
     unit : str
@@ -120,8 +123,8 @@ class Metric:
     minimum, maximum : float or None
         The metric's range, where it has one (the schema refuses values outside it).
     floor : Floor or None
-        How its noise floor is estimated (:func:`~experiments.metrics.compute_floors` returns
-        ``KEY_floor`` for each metric with one); None: no floor.
+        How its noise floor is estimated (:func:`~experiments.comparison.metrics.compute_floors`
+        returns ``KEY_floor`` for each metric with one); None: no floor.
     tolerance : Tolerance or None
         ``ivrom regress``'s rule for it; None: not checked (every ranked metric is).
     needs_stderr : bool
@@ -286,15 +289,16 @@ METRICS: tuple[Metric, ...] = (
 
 _BY_KEY = {m.key: m for m in METRICS}
 
-#: The keys of :data:`METRICS`, in order: what :func:`~experiments.metrics.compute_metrics` returns.
+#: The keys of :data:`METRICS`, in order: what
+#: :func:`~experiments.comparison.metrics.compute_metrics` returns.
 METRIC_KEYS: tuple[str, ...] = tuple(_BY_KEY)
 #: The metrics that score the test image (those with a direction): ranked by the verdict, shown
 #: in the report's table, checked by ``ivrom regress``.
 SCORES: tuple[Metric, ...] = tuple(m for m in METRICS if m.direction is not None)
 #: The keys ``ivrom regress`` checks, in the baselines' order.
 CHECKED_METRICS: tuple[str, ...] = tuple(m.key for m in METRICS if m.tolerance is not None)
-#: The metrics with a noise floor, in order: :func:`~experiments.metrics.compute_floors` returns
-#: ``KEY_floor`` for each.
+#: The metrics with a noise floor, in order: :func:`~experiments.comparison.metrics.compute_floors`
+#: returns ``KEY_floor`` for each.
 FLOOR_KEYS: tuple[str, ...] = tuple(m.key for m in METRICS if m.floor is not None)
 
 

@@ -28,7 +28,7 @@ inner loop (a few tens of milliseconds per view for the 64³ phantom at 128²).
 
 The blur radius of the indirect buffer tied to a forward-scattering cone angle and the slice
 spacing (Kniss et al. 2003) is the ``kniss`` model's parameter, fitted over a tracking sweep's
-conditions by :mod:`experiments.heldout`, not here.
+conditions by :mod:`experiments.studies.heldout`, not here.
 """
 
 from __future__ import annotations
@@ -44,8 +44,8 @@ from typing import Any
 
 import numpy as np
 
-from experiments.compare import medium_mask
-from experiments.metrics import flip_hdr, noise_floor, relmse
+from experiments.comparison.compare import medium_mask
+from experiments.comparison.metrics import flip_hdr, noise_floor, relmse
 from ivrom import prepare, render
 from ivrom.errors import InputError
 from ivrom.scene import Scene
@@ -304,7 +304,7 @@ class _ViewData:
     reference, stderr : ndarray, shape (H, W, 3)
         The reference's ``multiple`` estimator and its per-pixel standard error, radiance.
     mask : ndarray of bool, shape (H, W)
-        :func:`~experiments.compare.medium_mask`: pixels that see the medium.
+        :func:`~experiments.comparison.compare.medium_mask`: pixels that see the medium.
     reference_key : str
         The reference's cache key.
     """
@@ -367,9 +367,10 @@ class Split:
     """Before/after scores of one view set, with the noise floor and the Blinn–Phong baseline.
 
     ``floor`` holds what each metric reads for a perfect image given the reference's noise
-    (:func:`experiments.metrics.noise_floor`, from the per-pixel stderr). ``blinn_before`` is
-    the paper's baseline at the scene's parameters; ``blinn_after`` the same model with its own
-    fitted ``w_direct`` and ``specular_exponent`` (the only fitted keys it reads).
+    (:func:`experiments.comparison.metrics.noise_floor`, from the per-pixel stderr).
+    ``blinn_before`` is the paper's baseline at the scene's parameters; ``blinn_after`` the same
+    model with its own fitted ``w_direct`` and ``specular_exponent`` (the only fitted keys it
+    reads).
     """
 
     before: Scores

@@ -1,8 +1,8 @@
 """Sweeps: a grid of scene variants, each compared with its Mitsuba reference, run on Dask.
 
 A sweep file names a base scene and axes of dotted scene keys; every point of the grid is one
-:func:`experiments.compare.compare` (all decomposed rows). Points run as Dask tasks, on an
-embedded :class:`~distributed.LocalCluster` by default or on an existing cluster, and each
+:func:`experiments.comparison.compare.compare` (all decomposed rows). Points run as Dask tasks, on
+an embedded :class:`~distributed.LocalCluster` by default or on an existing cluster, and each
 finished point is appended to ``DIR/results.jsonl`` as one JSON line, so a sweep that is killed
 resumes where it stopped.
 
@@ -66,7 +66,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from experiments.sweep_results import (
+from experiments.studies.sweep_results import (
     RESULTS_FILE,
     SPEC_FILE,
     ResultsLog,
@@ -181,8 +181,8 @@ class SweepSpec:
     quick : bool
         Whether this is the ``--quick`` version.
     rows : tuple of str
-        Opt-in comparison rows (:data:`experiments.compare.EXTRA_ROWS`) every point runs besides
-        the default ones (the file's ``rows = [...]``).
+        Opt-in comparison rows (:data:`experiments.comparison.compare.EXTRA_ROWS`) every point runs
+        besides the default ones (the file's ``rows = [...]``).
     """
 
     name: str
@@ -415,7 +415,7 @@ def load_sweep(path: str | Path) -> SweepSpec:
 
 def _extra_rows(raw: Any, where: str) -> tuple[str, ...]:
     """The file's ``rows``: names of opt-in comparison rows, each known and not a default."""
-    from experiments.compare import EXTRA_ROWS
+    from experiments.comparison.compare import EXTRA_ROWS
 
     names = _string_list(raw, f"{where}: rows")
     known = {r.name for r in EXTRA_ROWS}
@@ -499,9 +499,10 @@ def pixel_statistics(
         ``relmse_terms``: ``[A, B, C]``, the means over the mask's pixels
         and channels of ``x²/w``, ``x t/w`` and ``t²/w`` with ``x``, ``t`` the two images
         divided by the target's mean and ``w = t² + ε``, so that the relMSE of the image scaled
-        by ``s`` is ``s² A − 2 s B + C`` (:func:`experiments.metrics.relmse` at ``s = 1``).
+        by ``s`` is ``s² A − 2 s B + C`` (:func:`experiments.comparison.metrics.relmse` at ``s =
+        1``).
     """
-    from experiments.metrics import RELMSE_EPSILON
+    from experiments.comparison.metrics import RELMSE_EPSILON
 
     x = image[mask].astype(np.float64)
     t = target[mask].astype(np.float64)
@@ -517,7 +518,8 @@ def pixel_statistics(
     scale = float(t.mean()) if t.size else 0.0
     terms = None
     if scale > 0:
-        # Rousselle et al. 2011's relMSE, expanded in the scale (experiments.metrics.relmse).
+        # Rousselle et al. 2011's relMSE, expanded in the scale
+        # (experiments.comparison.metrics.relmse).
         xn, tn = x / scale, t / scale
         w = tn**2 + RELMSE_EPSILON
         terms = [float(np.mean(xn**2 / w)), float(np.mean(xn * tn / w)), float(np.mean(tn**2 / w))]
@@ -617,7 +619,7 @@ def run_point(
 def _compare_point(
     base: Scene, point: Point, context: ReferenceContext, rows: Sequence[str] = ()
 ) -> dict[str, Any]:
-    from experiments.compare import ROW_NAMES, compare
+    from experiments.comparison.compare import ROW_NAMES, compare
     from reference.settings import ReferenceSettings
 
     scene = point_scene(base, point.params)
@@ -873,7 +875,7 @@ def run_sweep(
     ------
     InputError
         The output folder cannot be written, another sweep holds it
-        (:func:`experiments.sweep_results.lock_sweep_folder`), or the scheduler cannot be
+        (:func:`experiments.studies.sweep_results.lock_sweep_folder`), or the scheduler cannot be
         reached.
     """
     from reference.cache import default_cache_dir
@@ -931,7 +933,7 @@ def pending_points(
     """The points of ``spec`` (or ``points``) that ``out/results.jsonl`` does not hold finished:
     no record, a ``failed`` one with ``retry_failed``, or an ``ok`` one without a row of
     ``spec.rows``; ``repair``: cut a truncated last line off the file
-    (:func:`experiments.sweep_results.read_results`)."""
+    (:func:`experiments.studies.sweep_results.read_results`)."""
     done = read_results(Path(out) / RESULTS_FILE, repair=repair)
     finished = {"ok"} | (set() if retry_failed else {"failed"})
 
@@ -1176,7 +1178,7 @@ def _cmd_sweep(args) -> int:
     ]
     lines += [f"  failed: {params}: {error}" for params, error in summary.failed_points]
     if args.plot:
-        from experiments.tracking import plot_tracking, summary_lines
+        from experiments.studies.tracking import plot_tracking, summary_lines
 
         png, _, result = plot_tracking(out)
         data["tracking"] = result
@@ -1190,7 +1192,7 @@ def _cmd_sweep(args) -> int:
 
 
 def _cmd_plot(args) -> int:
-    from experiments.tracking import plot_tracking, summary_lines
+    from experiments.studies.tracking import plot_tracking, summary_lines
 
     png, js, result = plot_tracking(args.dir)
     if args.json:

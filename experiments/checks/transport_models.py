@@ -10,7 +10,7 @@ Each new model's field ``J`` (``ivrom.diffusion``, ``ivrom.kniss_diffusion``) is
 their own (isotropic) phase, so the records hand over ``J / p(θ)`` (``p(θ)`` one number for a
 directional light and an orthographic view): the image is exactly ``E · Σ albedo · J · α_v · T_v``.
 
-    python -m experiments.transport_models [--out models.json]
+    python -m experiments.checks.transport_models [--out models.json]
 """
 
 from __future__ import annotations
@@ -22,8 +22,8 @@ import time
 
 import numpy as np
 
-from experiments import slab_law
-from experiments.slab_law import semi_infinite_multiple_only
+from experiments.checks import slab_law
+from experiments.checks.slab_law import semi_infinite_multiple_only
 from ivrom.models import REGISTRY, get_model
 from ivrom.models.model import per_unit_phase
 
@@ -42,8 +42,8 @@ __all__ = [
 NEW_MODELS = ("diffusion", "diffusion-p1", "kniss-diffusion")
 OLD_MODELS = ("indirect", "kniss", "oz")
 
-#: The slab of :data:`experiments.slab_law.SLAB_SETTINGS` (160 voxels, optical depth 40 deep),
-#: 8 world units per voxel sideways instead of 1: 48 mean free paths wide. Diffusion, unlike
+#: The slab of :data:`experiments.checks.slab_law.SLAB_SETTINGS` (160 voxels, optical depth 40
+#: deep), 8 world units per voxel sideways instead of 1: 48 mean free paths wide. Diffusion, unlike
 #: IVROM's models, carries light sideways: at albedo 0.99 its diffusion length
 #: ``1/σ_eff`` is 5.8 mean free paths, and the box's sides must lie ≥ 4 of them from the
 #: centre for the centre to see an infinitely wide medium (within e^{−4}).

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from experiments.metrics import RELMSE_EPSILON
+from experiments.comparison.metrics import RELMSE_EPSILON
 from ivrom.errors import InputError
 
 __all__ = [
@@ -80,8 +80,9 @@ def relative_weights(
     """relMSE's per-entry weights, ``1 / (μ² (r/μ)² + μ² ε)`` on the mask and 0 elsewhere.
 
     With them ``mean_w((x − r)²)`` over the masked entries is exactly
-    :func:`experiments.metrics.relmse` (Rousselle et al. 2011, ε in units of the reference's mean
-    ``μ``), and the same weights measure every other difference of images (:func:`split_error`).
+    :func:`experiments.comparison.metrics.relmse` (Rousselle et al. 2011, ε in units of the
+    reference's mean ``μ``), and the same weights measure every other difference of images
+    (:func:`split_error`).
 
     Parameters
     ----------

@@ -4,7 +4,7 @@ One peer so far, VTK's ``vtkFixedPointVolumeRayCastMapper`` (shaded, offscreen),
 the optional extra ``peers`` (``pip install -e '.[peers]'``). It runs in a worker process of its
 own that answers one JSON request a line (:class:`VtkPeer`), so that a VTK crash, an OpenGL
 context that cannot be made or a hang cannot take the bench down with it, and so that its peak
-RSS is VTK's own. The bench child (:mod:`experiments.bench`, ``peers``) renders IVROM's
+RSS is VTK's own. The bench child (:mod:`experiments.performance.bench`, ``peers``) renders IVROM's
 ``blinn-phong`` and ``ivrom`` frames and asks the worker for VTK's frame of the same view in
 turn, view after view, repeat after repeat: the two sides alternate on one machine whose load
 changes.
@@ -178,8 +178,8 @@ class PeerFailed(RuntimeError):
 class VtkPeer:
     """A VTK worker process and its one-line JSON requests.
 
-    The worker runs ``experiments/peers.py`` as a script (``python -P``), so it loads numpy and
-    VTK and nothing of ivrom: its RSS is the peer's.
+    The worker runs ``experiments/performance/peers.py`` as a script (``python -P``), so it loads
+    numpy and VTK and nothing of ivrom: its RSS is the peer's.
     """
 
     #: The worker's command line; a class attribute so that a test can start one that fails.
@@ -424,4 +424,4 @@ def _worker_main() -> int:
 if __name__ == "__main__":  # pragma: no cover - the worker process
     if sys.argv[1:] == ["--vtk-worker"]:
         sys.exit(_worker_main())
-    sys.exit("usage: python -P experiments/peers.py --vtk-worker (use `ivrom bench`)")
+    sys.exit("usage: python -P experiments/performance/peers.py --vtk-worker (use `ivrom bench`)")

@@ -10,22 +10,22 @@ tracking numbers are reported on the *held-out* ones, before (the scene's parame
   is even. Every value of every axis appears in both halves (on ``tracking.toml``: 18 and 18).
 - **Objective**: the mean over the training points of ``(ln E_model − ln E_mitsuba)²``, energies
   being the mean luminances over the medium's pixels that the sweep records
-  (:func:`experiments.sweep.mean_luminance`); it is zero only for a model that tracks with no
-  bias.
+  (:func:`experiments.studies.sweep.mean_luminance`); it is zero only for a model that tracks with
+  no bias.
 - **Fitted keys** (:data:`MODEL_PARAMETERS`, each indirect model's ranges as its record in
   :mod:`ivrom.models` declares them): ``indirect``: ``ivrom.w_indirect`` (0–16, log1p)
   and ``transfer.sigma_i_ratio`` (0–4), with ``ivrom.indirect_post = false``
   (docs/calibration.md's better form); ``kniss``: ``ivrom.kniss_cone_deg`` (0–89°) and
   ``ivrom.kniss_forward`` (0–1); ``oz``: ``ivrom.oz_a`` (0.01–1, log) and ``ivrom.oz_b``
   (0–0.99), ``N`` and ``c`` as the scene sets them.
-- **Optimiser**: bounded Powell on the unit square, as :mod:`experiments.calibrate` (``xtol``
-  1e-3, ``ftol`` 1e-4, at most ``--max-evals`` evaluations), from the scene's values; the fit is
-  rounded to 4 significant digits and scored again.
+- **Optimiser**: bounded Powell on the unit square, as :mod:`experiments.studies.calibrate`
+  (``xtol`` 1e-3, ``ftol`` 1e-4, at most ``--max-evals`` evaluations), from the scene's values; the
+  fit is rounded to 4 significant digits and scored again.
 
 References come from the cache the sweep filled (:func:`reference.reference_cached`: the medium
 mask needs the reference's ``multiple`` image); Mitsuba's energies are the sweep's records.
 Each model is also scored, before and after, on the semi-infinite slab's closed form
-(:func:`experiments.slab_law.slab_law`).
+(:func:`experiments.checks.slab_law.slab_law`).
 """
 
 from __future__ import annotations
@@ -40,11 +40,11 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from experiments.calibrate import Parameter
-from experiments.compare import medium_mask
-from experiments.slab_law import slab_law
-from experiments.sweep import mean_luminance, point_scene
-from experiments.tracking import load_sweep_results
+from experiments.checks.slab_law import slab_law
+from experiments.comparison.compare import medium_mask
+from experiments.studies.calibrate import Parameter
+from experiments.studies.sweep import mean_luminance, point_scene
+from experiments.studies.tracking import load_sweep_results
 from ivrom import prepare, render
 from ivrom.errors import InputError
 from ivrom.models import REGISTRY
@@ -240,7 +240,7 @@ def heldout(
         ``train``, ``test`` and ``all``, each ``{"n", "log_slope", "log_r", "median", "min",
         "max"}``; ``slab_law`` holds ``before`` and ``after``, each the model's ratio to the
         semi-infinite slab's multiple-only closed form per albedo
-        (:func:`experiments.slab_law.slab_law`).
+        (:func:`experiments.checks.slab_law.slab_law`).
     """
     unknown = [m for m in models if m not in MODEL_PARAMETERS]
     if unknown:

@@ -1,18 +1,21 @@
-"""The JSON Schema of ``metrics.json`` (:meth:`experiments.compare.Comparison.to_json`), generated.
+"""The JSON Schema of ``metrics.json`` (:meth:`experiments.comparison.compare.Comparison.to_json`),
+generated.
 
-The metrics' part comes from :mod:`experiments.metric_registry` (each key, its type, range and
-whether it may be null), the rows' names and models from :data:`experiments.compare.ROWS` and
-:data:`~experiments.compare.EXTRA_ROWS`, the variants from :data:`reference.variant.VARIANTS`
-and the library versions from :data:`experiments.metrics.METRIC_LIBRARIES`: nothing is written
-twice. ``experiments/schemas/metrics.schema.json`` is this schema as a file, for readers outside
-Python; ``tests/test_metric_registry.py`` holds it to :func:`schema_text`, and
+The metrics' part comes from :mod:`experiments.comparison.metric_registry` (each key, its type,
+range and whether it may be null), the rows' names and models from
+:data:`experiments.comparison.compare.ROWS` and
+:data:`~experiments.comparison.compare.EXTRA_ROWS`, the variants from
+:data:`reference.variant.VARIANTS` and the library versions from
+:data:`experiments.comparison.metrics.METRIC_LIBRARIES`: nothing is written twice.
+``experiments/schemas/metrics.schema.json`` is this schema as a file, for readers outside Python;
+``tests/test_metric_registry.py`` holds it to :func:`schema_text`, and
 
-    python -m experiments.metrics_schema > experiments/schemas/metrics.schema.json
+    python -m experiments.comparison.metrics_schema > experiments/schemas/metrics.schema.json
 
 rewrites it after a change of the metrics, the variants or the libraries. The file names no
 rows or models (strings there): the model registry extends them, so a new model is one file and
 one registry line, and :func:`metrics_schema` fills their names in for validation, as
-:func:`experiments.converge.converge_schema` does for ``converge.json``.
+:func:`experiments.convergence.converge.converge_schema` does for ``converge.json``.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ from __future__ import annotations
 import json
 from typing import Any
 
-from experiments.metric_registry import FLOOR_KEYS, METRICS, Metric
+from experiments.comparison.metric_registry import FLOOR_KEYS, METRICS, Metric
 
 __all__ = ["metrics_schema", "schema_text", "validate_metrics_json"]
 
@@ -39,7 +42,7 @@ def _metric_schema(m: Metric) -> dict[str, Any]:
 def _row_schema(named: bool) -> dict[str, Any]:
     """One row of ``metrics.json``; ``named``: its name, model and estimator enumerated from the
     rows the code compares (the file leaves them strings)."""
-    from experiments.compare import EXTRA_ROWS, ROWS
+    from experiments.comparison.compare import EXTRA_ROWS, ROWS
 
     rows = (*ROWS, *EXTRA_ROWS)
     names = {
@@ -72,7 +75,7 @@ def _row_schema(named: bool) -> dict[str, Any]:
 def metrics_schema(named: bool = True) -> dict[str, Any]:
     """The JSON Schema of ``metrics.json``, from the registries it describes; ``named=False``
     leaves the rows' names, models and estimators strings (the file's form)."""
-    from experiments.metrics import METRIC_LIBRARIES
+    from experiments.comparison.metrics import METRIC_LIBRARIES
     from reference.variant import VARIANTS
 
     return {

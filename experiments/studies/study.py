@@ -4,7 +4,7 @@ of scene families beyond the tracking sweep's phantom (issue 25, docs/tracking.m
 Each family is a sweep file of ``experiments/sweeps/study/`` (:func:`family_files`): one kind
 of medium or light (the phase's asymmetry, chromatic albedo, thin shells, layers, several
 materials, a CT volume through a preset, the light's direction, the optical depth) with a few
-points along its own axes. The study runs every family as a sweep (:func:`experiments.sweep.
+points along its own axes. The study runs every family as a sweep (:func:`experiments.studies.sweep.
 run_sweep`, resumable, on one Dask cluster) with one row per model of
 :data:`ivrom.render.INDIRECT_MODELS`, read at run time, and scores (:func:`score_study`):
 
@@ -67,9 +67,9 @@ __all__ = [
 ]
 
 #: The families' sweep files.
-FAMILY_DIR = Path(__file__).parent / "sweeps" / "study"
+FAMILY_DIR = Path(__file__).parent.parent / "sweeps" / "study"
 STUDY_FILE = "study.json"
-SCHEMA_FILE = Path(__file__).parent / "schemas" / "study.schema.json"
+SCHEMA_FILE = Path(__file__).parent.parent / "schemas" / "study.schema.json"
 #: Issue 25's target, on the held-out families: log slope at least this, median ratio within
 #: this range, max / min ratio at most this, median per-pixel r at least this.
 TARGET = {"log_slope": 0.9, "median_ratio": (0.8, 1.25), "ratio_spread": 3.0, "pixel_r": 0.8}
@@ -113,8 +113,9 @@ def scored_models() -> dict[str, str]:
 
 
 def _extra_rows() -> tuple[str, ...]:
-    """The opt-in rows (:data:`experiments.compare.EXTRA_ROWS`) the scored models need."""
-    from experiments.compare import EXTRA_ROWS
+    """The opt-in rows (:data:`experiments.comparison.compare.EXTRA_ROWS`) the scored models
+    need."""
+    from experiments.comparison.compare import EXTRA_ROWS
 
     wanted = scored_models()
     return tuple(r.name for r in EXTRA_ROWS if r.name in wanted)
@@ -142,9 +143,10 @@ def run_families(
     fresh : bool
         Delete each family's results first (after a change of the renderer).
     workers : int, optional
-        Workers of the cluster (default :func:`experiments.sweep.default_workers`).
+        Workers of the cluster (default :func:`experiments.studies.sweep.default_workers`).
     context : ReferenceContext, optional
-        The reference cache, variant, threads and progress (:func:`experiments.sweep.run_sweep`).
+        The reference cache, variant, threads and progress
+        (:func:`experiments.studies.sweep.run_sweep`).
 
     Returns
     -------
@@ -152,8 +154,8 @@ def run_families(
         Family → the records of its finished points (grid order); and the run's facts:
         ``{"seconds", "points", "ran", "failed"}``.
     """
-    from experiments.sweep import _client, load_sweep, pending_points, run_sweep
-    from experiments.tracking import load_sweep_results
+    from experiments.studies.sweep import _client, load_sweep, pending_points, run_sweep
+    from experiments.studies.tracking import load_sweep_results
     from reference.context import ReferenceContext
 
     context = context if context is not None else ReferenceContext()
@@ -229,7 +231,7 @@ def group_scores(points: Sequence[dict[str, Any]]) -> dict[str, Any]:
     points : sequence of dict
         Each with ``e_model`` and ``e_ref`` (the model's and Mitsuba's energies: mean luminance
         over the medium, radiance units, positive) and ``pixel_r``, ``pixel_r_ceiling``,
-        ``relmse`` (float or ``None``: unknown; :func:`experiments.sweep.pixel_statistics`).
+        ``relmse`` (float or ``None``: unknown; :func:`experiments.studies.sweep.pixel_statistics`).
 
     Returns
     -------
@@ -238,7 +240,7 @@ def group_scores(points: Sequence[dict[str, Any]]) -> dict[str, Any]:
         "pixel_r_ceiling_median", "relmse_median"}``; ``log_slope`` and ``log_r`` are ``None``
         with fewer than two points or where either energy does not vary.
     """
-    from experiments.heldout import tracking_numbers
+    from experiments.studies.heldout import tracking_numbers
 
     e_model = np.array([p["e_model"] for p in points], float)
     e_ref = np.array([p["e_ref"] for p in points], float)
@@ -255,7 +257,7 @@ def group_scores(points: Sequence[dict[str, Any]]) -> dict[str, Any]:
 
 
 def _scaled_relmse(terms: Sequence[float] | None, s: float) -> float | None:
-    """relMSE of an image scaled by ``s``: ``s² A − 2 s B + C`` (:func:`experiments.sweep.
+    """relMSE of an image scaled by ``s``: ``s² A − 2 s B + C`` (:func:`experiments.studies.sweep.
     pixel_statistics`)."""
     if terms is None:
         return None
@@ -347,7 +349,7 @@ def score_study(records: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
     Parameters
     ----------
     records : dict
-        Family → its ``ok`` sweep records (:func:`experiments.sweep.run_point`).
+        Family → its ``ok`` sweep records (:func:`experiments.studies.sweep.run_point`).
 
     Returns
     -------

@@ -14,10 +14,10 @@ rule of ``--rules``, one after the other:
 
 Each result is compared with Chandrasekhar's H-function law of the semi-infinite slab and with
 the finite slab's adding–doubling solution at the slab's depth
-(:mod:`experiments.slab_law`); σ is the pooled standard error of the 16 pixels. A random walk
+(:mod:`experiments.checks.slab_law`); σ is the pooled standard error of the 16 pixels. A random walk
 (:func:`walk_scatterings`) counts the scattering events of a camera path at albedo 1.
 
-Run: ``python -m experiments.white_slab [--depth 1000 --spp 8192 --lights 1 0.5 --rules after
+Run: ``python -m experiments.checks.white_slab [--depth 1000 --spp 8192 --lights 1 0.5 --rules after
 --threads 1]``.
 """
 
@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from experiments.slab_law import finite_slab_reflectance, semi_infinite_reflectance
+from experiments.checks.slab_law import finite_slab_reflectance, semi_infinite_reflectance
 
 __all__ = ["SlabRun", "before_cap", "main", "run_case", "walk_scatterings", "white_slab_scene"]
 
@@ -172,7 +172,7 @@ def _rows(runs: list[SlabRun], depth_mfp: float, events: dict[str, float]) -> li
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m experiments.white_slab", description=__doc__)
+    p = argparse.ArgumentParser(prog="python -m experiments.checks.white_slab", description=__doc__)
     p.add_argument("--depth", type=float, default=1000.0, help="slab depth, mean free paths")
     p.add_argument("--width", type=float, default=10000.0, help="slab width, mean free paths")
     p.add_argument("--spp", type=int, default=8192)

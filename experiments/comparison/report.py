@@ -1,7 +1,7 @@
 """The comparison's report: its verdict, the metric table, PNG panels, EXRs, HTML and Markdown.
 
-The page leads with its answer (:mod:`experiments.verdict`): per reference estimator, the row
-that tracks it best, its margin over the runner-up and over the noise floor, and each row's
+The page leads with its answer (:mod:`experiments.comparison.verdict`): per reference estimator, the
+row that tracks it best, its margin over the runner-up and over the noise floor, and each row's
 energy. The table groups the rows by estimator and marks the best value of each column.
 
 Every image is shown at one fixed exposure, the scene's white radiance ``max(E) p(θ)``
@@ -23,10 +23,9 @@ from typing import Any
 import numpy as np
 from matplotlib.figure import Figure
 
-from experiments.figures import plain_text, save_figure
-from experiments.metric_registry import SCORES, metric
-from experiments.metrics import MASK_CHANNEL, flip_hdr_map
-from experiments.verdict import (
+from experiments.comparison.metric_registry import SCORES, metric
+from experiments.comparison.metrics import MASK_CHANNEL, flip_hdr_map
+from experiments.comparison.verdict import (
     ESTIMATOR_ORDER,
     ESTIMATOR_TITLES,
     EstimatorVerdict,
@@ -34,6 +33,7 @@ from experiments.verdict import (
     headline,
     verdicts,
 )
+from experiments.figures import plain_text, save_figure
 from ivrom.atomic import make_output_folder, write_text_atomic
 from ivrom.exr import write_exr
 from ivrom.preview import to_srgb8, white_radiance
@@ -50,12 +50,12 @@ __all__ = [
 ]
 
 #: (metric key, column title, format): one column per metric that scores the image
-#: (:data:`experiments.metric_registry.SCORES`); each shows its noise floor beside it.
+#: (:data:`experiments.comparison.metric_registry.SCORES`); each shows its noise floor beside it.
 TABLE_COLUMNS = tuple((m.key, m.column, m.fmt) for m in SCORES)
 #: The relative-error map's colour range: ±100 % (beyond it the colour bar's arrows).
 RELATIVE_ERROR_RANGE = 1.0
 #: The z-score map's colour range, in reference standard errors: inside ±2 the error is noise
-#: (:data:`experiments.verdict.RESOLVED_FACTOR`), at ±5 it is surely not.
+#: (:data:`experiments.comparison.verdict.RESOLVED_FACTOR`), at ±5 it is surely not.
 Z_RANGE = 5.0
 _BAD_COLOUR = "0.6"
 
@@ -153,7 +153,7 @@ def _channels(image: np.ndarray, prefix: str = "") -> dict[str, np.ndarray]:
 def write_images(comparison, out_dir: str | Path) -> dict[str, Path]:
     """Write the comparison's EXRs into ``out_dir``: ``reference.exr``, ``ivrom_<row>.exr`` and
     ``error_<row>.exr``, each with the scored pixels as its ``mask.Y`` channel
-    (:data:`experiments.metrics.MASK_CHANNEL`); returns the paths by file name.
+    (:data:`experiments.comparison.metrics.MASK_CHANNEL`); returns the paths by file name.
 
     ``error_<row>.exr`` holds ``relative_error.Y``, ``z.Y`` and ``flip_hdr.Y`` (the report's
     maps; ``z`` NaN where the reference has no standard error) and ``difference.R/G/B``
@@ -396,11 +396,12 @@ def write_report(
     name.
 
     The EXRs of :func:`write_images`, ``panels.png``, ``panel_<row>.png``, ``report.html`` and
-    ``report.md``. The page leads with the verdict (:func:`experiments.verdict.verdicts`).
+    ``report.md``. The page leads with the verdict
+    (:func:`experiments.comparison.verdict.verdicts`).
 
     Parameters
     ----------
-    comparison : experiments.compare.Comparison
+    comparison : experiments.comparison.compare.Comparison
     out_dir : str or Path
         The output folder.
     convergence : dict, optional

@@ -2,9 +2,9 @@
 by how much, whether that is beyond the reference's noise, and how much light each row misses.
 
 Pure functions of a metric table: the ``rows`` of ``metrics.json``
-(:meth:`experiments.compare.Comparison.to_json`), each a mapping with ``name``,
+(:meth:`experiments.comparison.compare.Comparison.to_json`), each a mapping with ``name``,
 ``reference_estimator``, ``metrics`` and ``floors``, optionally with ``converge.json``'s
-``rows`` (:mod:`experiments.converge`) for the model / discretization split.
+``rows`` (:mod:`experiments.convergence.converge`) for the model / discretization split.
 
 The rules
 ---------
@@ -15,7 +15,7 @@ The rules
   is resolved when it exceeds :data:`RESOLVED_FACTOR` times the estimator's relMSE floor; below
   that it is indistinguishable at the reference's spp.
 - **Energy**: ``energy_ratio`` ``ρ = Σ IVROM / Σ reference`` with its standard error ``σ``
-  (:func:`experiments.metrics.energy_ratio_stderr`); ``ρ`` differs from 1 when
+  (:func:`experiments.comparison.metrics.energy_ratio_stderr`); ``ρ`` differs from 1 when
   ``|ρ − 1| > RESOLVED_FACTOR · σ``: "too dark" below 1, "too bright" above.
 """
 
@@ -25,7 +25,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-from experiments.metric_registry import SCORES, badness, metric
+from experiments.comparison.metric_registry import SCORES, badness, metric
 from ivrom.models import REGISTRY
 
 __all__ = [
@@ -65,7 +65,8 @@ SUBJECTS = {
     "blinn-phong": "the Blinn–Phong baseline",
     "absorption": "absorption + emission",
 }
-# The rows a model adds (experiments.compare.EXTRA_ROWS) are named by their model's record.
+# The rows a model adds (experiments.comparison.compare.EXTRA_ROWS) are named by their model's
+# record.
 SUBJECTS.update({n: m.subject for n, m in REGISTRY.items() if n not in SUBJECTS})
 
 #: The metrics whose winners the verdict names where they disagree with relMSE's: the noise-
@@ -85,8 +86,8 @@ def _subject(name: str) -> str:
 
 def best_of(rows: Sequence[Mapping[str, Any]], key: str) -> str | None:
     """The name of the row with the best value of metric ``key`` (its direction in
-    :mod:`experiments.metric_registry`); the first in the table's order on a tie; None where no
-    row has a value."""
+    :mod:`experiments.comparison.metric_registry`); the first in the table's order on a tie; None
+    where no row has a value."""
     scored = [(r["metrics"].get(key), i, r["name"]) for i, r in enumerate(rows)]
     scored = [(badness(key, v), i, n) for v, i, n in scored if v is not None]
     return min(scored)[2] if scored else None
@@ -178,7 +179,7 @@ class EstimatorVerdict:
         ``relmse > RESOLVED_FACTOR · floor``: the best row's error is beyond noise.
     best_by_metric : dict
         ``{metric: row}``, the best row by each metric that has a direction
-        (:data:`experiments.metric_registry.SCORES`) and values.
+        (:data:`experiments.comparison.metric_registry.SCORES`) and values.
     energy : tuple of EnergyVerdict
         One per row, in the table's order.
     model, discretization : float or None

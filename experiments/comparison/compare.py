@@ -30,8 +30,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from experiments import metrics as _metrics
-from experiments.metrics import compute_floors, compute_metrics, metric_library_versions
+from experiments.comparison import metrics as _metrics
+from experiments.comparison.metrics import compute_floors, compute_metrics, metric_library_versions
 from ivrom import __version__, prepare, render
 from ivrom.errors import InputError
 from ivrom.models import INDIRECT_MODELS
@@ -84,10 +84,10 @@ class RowResult:
     image : ndarray, shape (H, W, 3)
         The IVROM radiance.
     metrics : dict
-        :func:`experiments.metrics.compute_metrics` keys.
+        :func:`experiments.comparison.metrics.compute_metrics` keys.
     floors : dict
         ``{metric + "_floor": value}``: what each metric reads for a perfect image, given the
-        reference's noise (:func:`experiments.metrics.compute_floors`).
+        reference's noise (:func:`experiments.comparison.metrics.compute_floors`).
     """
 
     row: Row
@@ -174,8 +174,8 @@ def medium_mask(absorption: np.ndarray, reference: np.ndarray) -> np.ndarray:
 
     The background is black in both renderers; leaving it in would dilute every mean-type metric
     by the frame's empty area, so metrics are averaged over these pixels only
-    (:func:`experiments.metrics.medium_mask` of the two; ``ivrom compare`` writes it into its
-    EXRs as the ``mask.Y`` channel, where ``ivrom metrics`` finds it).
+    (:func:`experiments.comparison.metrics.medium_mask` of the two; ``ivrom compare`` writes it into
+    its EXRs as the ``mask.Y`` channel, where ``ivrom metrics`` finds it).
     """
     return _metrics.medium_mask(absorption, reference)
 

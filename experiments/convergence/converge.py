@@ -5,18 +5,19 @@ Shear-Warp's grids (one-voxel slabs, one intermediate pixel per voxel column, li
 the voxel grid) add. ``ivrom.refine = m`` (:mod:`ivrom.refinement`) refines every one of those
 grids together on the field Mitsuba interpolates, with every length of the model itself kept in
 world units, so each row's images converge to one continuum image as ``m → ∞``. This module
-renders every row of the comparison (:data:`experiments.compare.ROWS`, and the opt-in rows when
-named) at a few levels ``m`` against *one* reference, scores every level on the same pixels (the
-coarsest level's mask), and extrapolates the *images* (:mod:`experiments.continuum`):
+renders every row of the comparison (:data:`experiments.comparison.compare.ROWS`, and the opt-in
+rows when named) at a few levels ``m`` against *one* reference, scores every level on the same
+pixels (the coarsest level's mask), and extrapolates the *images*
+(:mod:`experiments.convergence.continuum`):
 
 - **model error**: every metric of the continuum image against the reference, with the
-  reference's noise floor; an error within :data:`experiments.verdict.RESOLVED_FACTOR` floors is
-  reported as not resolved (never below zero);
+  reference's noise floor; an error within :data:`experiments.comparison.verdict.RESOLVED_FACTOR`
+  floors is reported as not resolved (never below zero);
 - **discretization** of level ``m``: the metric of that level's image against the continuum.
 
 Both are non-negative. relMSE's split adds up with its cross term, all in the reference's
 weights: ``relMSE(I_m, R) = model + discretization + cross`` exactly
-(:func:`experiments.continuum.split_error`); the energy ratio splits as a product.
+(:func:`experiments.convergence.continuum.split_error`); the energy ratio splits as a product.
 
 Reading the numbers
 -------------------
@@ -27,8 +28,8 @@ The order is fitted from the finest three levels' image differences,
 uniformly the image converges, and with four levels or more ``orders`` gives the order of every
 three successive levels, so that a coarse level outside the asymptotic range shows. Where the
 differences do not shrink, or shrink slower than first order
-(:data:`experiments.continuum.MIN_ORDER`), no order is fitted, the finest level stands for the
-continuum and the row is flagged: add a finer level (``--levels 1,2,4,8``).
+(:data:`experiments.convergence.continuum.MIN_ORDER`), no order is fitted, the finest level stands
+for the continuum and the row is flagged: add a finer level (``--levels 1,2,4,8``).
 """
 
 from __future__ import annotations
@@ -48,8 +49,16 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from experiments.compare import ALL_ROW_NAMES, ROW_NAMES, Comparison, compare, select_rows
-from experiments.continuum import (
+from experiments.comparison.compare import (
+    ALL_ROW_NAMES,
+    ROW_NAMES,
+    Comparison,
+    compare,
+    select_rows,
+)
+from experiments.comparison.metrics import compute_metrics
+from experiments.comparison.verdict import RESOLVED_FACTOR
+from experiments.convergence.continuum import (
     ASSUMED_ORDER,
     DIFFERENCE_RTOL,
     MIN_ALIGNMENT,
@@ -59,8 +68,6 @@ from experiments.continuum import (
     relative_weights,
     split_error,
 )
-from experiments.metrics import compute_metrics
-from experiments.verdict import RESOLVED_FACTOR
 from ivrom.atomic import make_output_folder
 from ivrom.errors import InputError
 from ivrom.refinement import MAX_REFINE
@@ -97,7 +104,8 @@ __all__ = [
 #: oscillate against level 2's: docs/convergence.md §3): the continuum comes from 2, 4, 8.
 DEFAULT_LEVELS = (1, 2, 4, 8)
 
-#: The quantities of the split's summary (:func:`experiments.metrics.compute_metrics` keys).
+#: The quantities of the split's summary (:func:`experiments.comparison.metrics.compute_metrics`
+#: keys).
 QUANTITIES = ("relmse_corrected", "energy_ratio")
 
 
@@ -143,10 +151,10 @@ def richardson(
 ) -> Extrapolation:
     """Richardson extrapolation of a scalar sequence computed at levels of constant ratio.
 
-    The scalar form of :func:`experiments.continuum.extrapolate_images`, for one quantity
-    measured at each level (a metric that is linear in the image, such as an energy, extrapolates
-    to the same value as the image does). ``ivrom converge`` extrapolates the images, not its
-    metrics: a squared metric's levels mix the model's error with the grid's
+    The scalar form of :func:`experiments.convergence.continuum.extrapolate_images`, for one
+    quantity measured at each level (a metric that is linear in the image, such as an energy,
+    extrapolates to the same value as the image does). ``ivrom converge`` extrapolates the images,
+    not its metrics: a squared metric's levels mix the model's error with the grid's
     (``|e|² + 2⟨e, C⟩hᵖ + |C|²h²ᵖ``) and its extrapolation does not split them.
 
     Models ``e_m = e∞ + C·m^(−p)``. From the last three values ``e_a, e_b, e_c`` (coarse to
@@ -294,7 +302,7 @@ class LevelResult:
         The row's IVROM render time at this level, s (its preprocessing excluded).
     split : Split or None
         The level's relMSE split at the continuum image
-        (:func:`experiments.continuum.split_error`).
+        (:func:`experiments.convergence.continuum.split_error`).
     discretization : dict
         Every metric of this level against the continuum image (the continuum as the
         reference; ``relmse`` in the reference's weights, :attr:`split`'s); empty where the
@@ -330,15 +338,15 @@ class RowConvergence:
     Attributes
     ----------
     name : str
-        The row (:data:`experiments.compare.ROWS` or an opt-in row).
+        The row (:data:`experiments.comparison.compare.ROWS` or an opt-in row).
     levels : tuple of LevelResult
         Coarse to fine.
     extrapolation : ImageExtrapolation
         The continuum image and the order it was extrapolated with.
     model : dict
         Every metric of the continuum image against the reference estimator, with the
-        reference's noise floor (:func:`experiments.metrics.compute_metrics` keys): the model's
-        own error.
+        reference's noise floor (:func:`experiments.comparison.metrics.compute_metrics` keys): the
+        model's own error.
     relmse_floor : float or None
         What relMSE reads for a perfect image given the reference's noise (one reference, one
         mask: the same at every level).
@@ -357,7 +365,8 @@ class RowConvergence:
     @property
     def model_resolved(self) -> bool | None:
         """Whether the continuum's noise-corrected relMSE exceeds
-        :data:`experiments.verdict.RESOLVED_FACTOR` times the noise floor; None without one."""
+        :data:`experiments.comparison.verdict.RESOLVED_FACTOR` times the noise floor; None without
+        one."""
         corrected, floor = self.model.get("relmse_corrected"), self.relmse_floor
         if corrected is None or floor is None:
             return None
@@ -413,7 +422,7 @@ class Convergence:
     levels : tuple of int
         The refinement levels, coarse to fine.
     rows : tuple of RowConvergence
-        In :data:`experiments.compare.ROWS` order, then the opt-in rows.
+        In :data:`experiments.comparison.compare.ROWS` order, then the opt-in rows.
     reference : dict
         ``spp, passes, variant, key, cached`` of the one reference (``cached``: whether the
         coarsest level found it in the cache).
@@ -446,7 +455,7 @@ class Convergence:
 
 def converge_schema() -> dict[str, Any]:
     """The JSON Schema of ``converge.json``: ``experiments/schemas/converge.schema.json`` with
-    the rows' names (:data:`experiments.compare.ALL_ROW_NAMES`, which the model registry
+    the rows' names (:data:`experiments.comparison.compare.ALL_ROW_NAMES`, which the model registry
     extends) filled in."""
     text = (resources.files("experiments") / "schemas" / "converge.schema.json").read_text()
     schema = json.loads(text)
@@ -537,10 +546,10 @@ def converge(
     progress: bool | None = None,
 ) -> Convergence:
     """Render the comparison's rows at each refinement level and extrapolate their images to
-    ``m → ∞`` (:mod:`experiments.continuum`).
+    ``m → ∞`` (:mod:`experiments.convergence.continuum`).
 
-    Each level is :func:`experiments.compare.compare` of the scene with ``ivrom.refine = m``;
-    the reference's cache key ignores ``[ivrom]``, so every level scores against the one
+    Each level is :func:`experiments.comparison.compare.compare` of the scene with ``ivrom.refine =
+    m``; the reference's cache key ignores ``[ivrom]``, so every level scores against the one
     reference, and the later levels score the coarsest level's mask.
 
     Parameters
@@ -549,7 +558,8 @@ def converge(
     levels : sequence of int
         Refinement levels (:func:`check_levels`), coarse to fine.
     rows : sequence of str, optional
-        Row names (default: all of :data:`experiments.compare.ROWS`; opt-in rows by name).
+        Row names (default: all of :data:`experiments.comparison.compare.ROWS`; opt-in rows by
+        name).
     settings : ReferenceSettings, optional
         The reference's settings; default :meth:`reference.ReferenceSettings.from_scene` (the
         scene's ``[reference]`` table).
@@ -557,7 +567,7 @@ def converge(
         The reference cache; without it the reference is rendered once into a temporary
         folder and stored nowhere.
     variant, threads
-        Passed to :func:`experiments.compare.compare`.
+        Passed to :func:`experiments.comparison.compare.compare`.
     progress : bool, optional
         One line per level and row on stderr, and the reference's progress bar (default: when
         stderr is a terminal).
@@ -631,7 +641,7 @@ def write_continuum_images(convergence: Convergence, out_dir: str | Path) -> lis
     -------
     list of Path
     """
-    from experiments.metrics import MASK_CHANNEL
+    from experiments.comparison.metrics import MASK_CHANNEL
     from ivrom.exr import write_exr
 
     mask = convergence.comparisons[0].mask.astype(np.float32)

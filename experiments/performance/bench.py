@@ -8,19 +8,19 @@ Sections of ``bench.json`` (docs/design.md §7 for the anchors):
   the RSS is this workload's alone;
 - ``time_vs_error``: IVROM at several quality settings and Mitsuba at 1 … N spp, each point
   ``(seconds, relMSE against a converged reference)`` per decomposed row
-  (:data:`experiments.compare.ROWS`), and ``equal_error_ratio``: Mitsuba's seconds to reach
-  IVROM's error over IVROM's seconds, per row;
+  (:data:`experiments.comparison.compare.ROWS`), and ``equal_error_ratio``: Mitsuba's seconds to
+  reach IVROM's error over IVROM's seconds, per row;
 - ``skipping``: each exact shortcut on and off, alternated, with repeats;
 - ``scaling``: frame time against voxel and pixel counts, with fitted exponents;
 - ``reference_speed``: Mitsuba's paths per second on the phantom, llvm against scalar;
 - ``peers``: other volume renderers on the paper workload's volume, image and views, alternated
-  with IVROM's ``blinn-phong`` and ``ivrom`` frames (:mod:`experiments.peers`): per peer its
-  per-frame seconds, preprocessing, threads, IVROM's frames measured beside it and the ratios
+  with IVROM's ``blinn-phong`` and ``ivrom`` frames (:mod:`experiments.performance.peers`): per peer
+  its per-frame seconds, preprocessing, threads, IVROM's frames measured beside it and the ratios
   IVROM / peer, or ``{"skipped": reason}`` where the peer cannot run here;
 - ``engine_candidates``: the engines that were candidates for the fast engine
-  (:mod:`experiments.engine_candidates`: DrJit's LLVM backend) beside the fused engine on the
-  paper workload's volume, alternated: per-frame seconds, the ratio and the largest difference
-  between their images, or ``{"skipped": reason}``.
+  (:mod:`experiments.performance.engine_candidates`: DrJit's LLVM backend) beside the fused engine
+  on the paper workload's volume, alternated: per-frame seconds, the ratio and the largest
+  difference between their images, or ``{"skipped": reason}``.
 
 Every ratio is measured in one run with its two sides alternated, repeated (min and median kept):
 the machine is shared and noisy. Mitsuba timings exclude JIT compilation (a warm-up render at the
@@ -260,7 +260,7 @@ def versions() -> dict[str, Any]:
         out["mitsuba"], out["drjit"] = mitsuba.__version__, drjit.__version__
     except ImportError:  # pragma: no cover - both are dependencies
         pass
-    root = Path(__file__).resolve().parent.parent
+    root = Path(__file__).resolve().parents[2]
     try:
         commit = subprocess.run(
             ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True
@@ -462,8 +462,16 @@ def _engines_child(params: dict[str, Any]) -> dict[str, Any]:
 
 
 def _run_child(kind: str, params: dict[str, Any], timeout: float = 3600) -> dict[str, Any]:
-    """Run ``python -m experiments.bench --child KIND PARAMS`` and parse its JSON line."""
-    cmd = [sys.executable, "-m", "experiments.bench", "--child", kind, json.dumps(params)]
+    """Run ``python -m experiments.performance.bench --child KIND PARAMS`` and parse its JSON
+    line."""
+    cmd = [
+        sys.executable,
+        "-m",
+        "experiments.performance.bench",
+        "--child",
+        kind,
+        json.dumps(params),
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
     if proc.returncode != 0:
         raise RuntimeError(f"bench child {kind} failed: {proc.stderr.strip()[-2000:]}")
@@ -592,7 +600,7 @@ def mitsuba_time_at(points: list[dict[str, Any]], error: float) -> tuple:
 
 def time_vs_error(cfg: BenchConfig, context: ReferenceContext | None) -> dict[str, Any]:
     """Section b, its reference through ``context``'s cache."""
-    from experiments.compare import medium_mask
+    from experiments.comparison.compare import medium_mask
     from reference import ReferenceSettings, reference_cached
 
     scene = _phantom(cfg.tve_shape, cfg.tve_px)
@@ -629,8 +637,9 @@ def time_vs_error(cfg: BenchConfig, context: ReferenceContext | None) -> dict[st
 
 def _tve_rows():
     """The rows time against error measures: every row, the opt-in indirect models' too
-    (:data:`experiments.compare.EXTRA_ROWS`), so that a registered model has its entry."""
-    from experiments.compare import EXTRA_ROWS, ROWS
+    (:data:`experiments.comparison.compare.EXTRA_ROWS`), so that a registered model has its
+    entry."""
+    from experiments.comparison.compare import EXTRA_ROWS, ROWS
 
     return ROWS + EXTRA_ROWS
 
@@ -638,7 +647,7 @@ def _tve_rows():
 def _ivrom_points(cfg: BenchConfig, scene, prepared, ref, mask) -> list[dict[str, Any]]:
     """Each row's IVROM frame time and relMSE at each of ``cfg.tve_settings`` (every row,
     the opt-in indirect models' included)."""
-    from experiments.metrics import relmse
+    from experiments.comparison.metrics import relmse
 
     points: list[dict[str, Any]] = []
     for spacing, scale, storage in cfg.tve_settings:
@@ -675,7 +684,7 @@ def _ivrom_points(cfg: BenchConfig, scene, prepared, ref, mask) -> list[dict[str
 def _mitsuba_points(cfg: BenchConfig, mitsuba, ref, mask) -> list[dict[str, Any]]:
     """Each row's estimator rendered by Mitsuba at each of ``cfg.tve_spp``: time and relMSE
     (rows of one estimator share its renders)."""
-    from experiments.metrics import relmse
+    from experiments.comparison.metrics import relmse
 
     points: list[dict[str, Any]] = []
     done: dict[tuple[str, int], tuple[list[float], list[float]]] = {}
@@ -708,7 +717,7 @@ def _equal_error(points: list[dict[str, Any]], ref, mask) -> tuple[dict, dict]:
     """Per row: Mitsuba's time at the error of IVROM's default frame over that frame's time
     (the equal-error ratio), and how it was found; marks ``relmse_excess`` and the Pareto front
     on ``points``."""
-    from experiments.metrics import compute_floors
+    from experiments.comparison.metrics import compute_floors
 
     floors = {}
     ratios: dict[str, Any] = {}
@@ -906,7 +915,7 @@ def reference_speed(cfg: BenchConfig) -> dict[str, Any]:
     return out
 
 
-# -- the peers child: IVROM here, the peer in its worker (experiments.peers) --------------------
+# -- the peers child: IVROM here, the peer in its worker (experiments.performance.peers) -----
 def _footprint(image: np.ndarray) -> np.ndarray:
     """Pixels that show the medium: more than 1 % of the image's brightest."""
     lum = np.asarray(image, dtype=np.float64)[..., :3].sum(axis=-1)
@@ -938,7 +947,7 @@ def _peers_child(params: dict[str, Any]) -> dict[str, Any]:
 
     ``params``: ``shape`` ``[z, y, x]``, ``px``, ``views``, ``storage``, ``repeats``.
     """
-    from experiments.peers import PeerFailed, VtkPeer, _peak_rss_mb, one_line, vtk_setup
+    from experiments.performance.peers import PeerFailed, VtkPeer, _peak_rss_mb, one_line, vtk_setup
     from ivrom import prepare, render
     from ivrom.compositing import resolve_threads
     from ivrom.render import prepare_view
@@ -1034,7 +1043,7 @@ def peers(cfg: BenchConfig) -> dict[str, Any]:
     """Section 4: VTK's fixed-point ray caster beside IVROM on the paper workload's sizes (in a
     child process; VTK in a worker of its own). A peer that cannot run is skipped with its
     reason, never an error."""
-    from experiments.peers import one_line, vtk_missing
+    from experiments.performance.peers import one_line, vtk_missing
 
     reason = vtk_missing()
     if reason is not None:
@@ -1055,8 +1064,8 @@ def peers(cfg: BenchConfig) -> dict[str, Any]:
 def _candidates_child(params: dict[str, Any]) -> dict[str, Any]:
     """The engine candidates beside the fused engine on the paper workload's volume: the
     Blinn–Phong frame along the y axis (β = 0°), obliquely (30°) and along x (90°), alternated
-    view by view (:func:`experiments.engine_candidates.compare_engines`)."""
-    from experiments.engine_candidates import compare_engines
+    view by view (:func:`experiments.performance.engine_candidates.compare_engines`)."""
+    from experiments.performance.engine_candidates import compare_engines
     from ivrom.compositing import resolve_threads
 
     shape, px, storage = params["shape"], params["px"], params["storage"]
@@ -1072,8 +1081,8 @@ def _candidates_child(params: dict[str, Any]) -> dict[str, Any]:
 def candidates(cfg: BenchConfig) -> dict[str, Any]:
     """Section 5: the engine candidates (DrJit's LLVM backend) beside the fused engine on the
     paper workload, in a child process; a candidate that cannot run is skipped with its reason."""
-    from experiments.engine_candidates import drjit_available
-    from experiments.peers import one_line
+    from experiments.performance.engine_candidates import drjit_available
+    from experiments.performance.peers import one_line
 
     # The chosen engine (numba) runs on the CPU only; the candidate's code would run on CUDA
     # unchanged, which is recorded where a GPU is present to try it.
@@ -1410,4 +1419,6 @@ def _child_main(kind: str, params_json: str) -> int:
 if __name__ == "__main__":  # pragma: no cover - the bench's child processes
     if len(sys.argv) == 4 and sys.argv[1] == "--child":
         sys.exit(_child_main(sys.argv[2], sys.argv[3]))
-    sys.exit("usage: python -m experiments.bench --child KIND PARAMS (use `ivrom bench`)")
+    sys.exit(
+        "usage: python -m experiments.performance.bench --child KIND PARAMS (use `ivrom bench`)"
+    )

@@ -1,0 +1,12 @@
+"""``ivrom bench``: what IVROM's speed buys, measured on this machine.
+
+Modules, one per concept:
+
+- :mod:`~experiments.performance.bench`: the bench's sections, ``bench.json`` and its plots;
+- :mod:`~experiments.performance.peers`: other volume renderers timed beside IVROM (VTK);
+- :mod:`~experiments.performance.engine_candidates`: engines measured against the fused one.
+
+No module is imported with the package, so that ``ivrom --help`` loads none of their libraries.
+"""
+
+__all__ = ["bench", "engine_candidates", "peers"]
