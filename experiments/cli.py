@@ -1,539 +1,77 @@
-"""``ivrom compare``, ``converge``, ``metrics``, ``bench``, ``regress``, ``calibrate`` and the
-registration of the others (``sweep``, ``stress``, ``heldout``, ``study``): the comparator's
-command line."""
+"""The comparator's command line: which group registers each command of ``ivrom``.
+
+Each group's ``cli`` module registers its commands and runs them (``compare`` and ``metrics``
+in :mod:`experiments.comparison.cli`, ``bench`` in :mod:`experiments.performance.cli`, …); this
+table imports only the group of the command asked for, so that registering or running one
+command imports none of the other groups' modules.
+"""
 
 from __future__ import annotations
 
-import argparse
-import json
-import sys
-from pathlib import Path
-from typing import Any
-
-from ivrom.arguments import add_scene_arguments, input_paths, positive_int, scene_from_args
-from ivrom.atomic import check_writable, make_output_folder
-from ivrom.budget import parse_size
-from ivrom.errors import InputError
+from collections.abc import Callable
 
 __all__ = ["COMMANDS", "add_experiment_command", "add_experiment_commands"]
 
 
-def _cmd_compare(args: argparse.Namespace) -> int:
-    from experiments.comparison.compare import compare, select_rows
-    from experiments.comparison.metrics_schema import validate_metrics_json
-    from experiments.comparison.report import find_convergence, write_report
-    from ivrom.atomic import atomic_folder, check_output_folder, check_outputs, write_text_atomic
-    from reference.cli import reference_settings
-    from reference.context import ReferenceContext
-
-    scene = scene_from_args(args)
-    if args.refine is not None:
-        scene = scene.with_overrides([f"ivrom.refine={args.refine}"])
-    rows = [r.strip() for r in args.rows.split(",")] if args.rows else None
-    select_rows(rows)
-    settings = reference_settings(args, scene)
-    inputs = input_paths(args, scene)
-    out = check_output_folder(args.out or f"results/{scene.name}-{scene.content_hash()}", inputs)
-    if out.is_dir():
-        check_outputs([out / name for name in _COMPARE_FILES], inputs)
-    comparison = compare(
-        scene, rows=rows, settings=settings, context=ReferenceContext.from_args(args)
-    )
-    convergence = find_convergence(comparison, [out.parent, Path("results")])
-    data = comparison.to_json()
-    validate_metrics_json(data)
-    text = json.dumps(data, indent=2)
-    # All or nothing: the files are written into a copy of the folder that replaces it at the
-    # end, so an error or a signal leaves an existing folder as it was.
-    with atomic_folder(out, inputs) as work:
-        write_report(comparison, work, convergence=convergence)
-        write_text_atomic(work / "metrics.json", text + "\n")
-    if args.json:
-        print(text)
-    else:
-        _print_table(comparison)
-        print(f"wrote metrics.json, the EXRs and the figures into {out}", file=sys.stderr)
-    # Absolute, so that it opens from wherever the line is pasted.
-    page = (out / "report.html").resolve().as_uri()
-    print(f"report: {page}  (open it in a browser)", file=sys.stderr)
-    return 0
-
-
-#: The files of ``ivrom compare`` with fixed names (besides ``ivrom_ROW.exr`` and the panels).
-_COMPARE_FILES = ("metrics.json", "reference.exr", "report.html", "report.md", "panels.png")
-
-
-def _compare_description() -> str:
-    from experiments.comparison.compare import EXTRA_ROWS, ROWS
-
-    lines = [
-        "Render each row's IVROM model and score it against the Mitsuba estimator it approximates,",
-        "over the pixels that see the medium, each metric beside its noise floor; write "
-        "metrics.json,",
-        "report.html, report.md, the figures (PNG, SVG) and the EXRs into --out "
-        "(docs/comparison.md).",
-        "",
-        "rows (--rows):",
-    ]
-    for r in (*ROWS, *EXTRA_ROWS):
-        model = r.ivrom_model + (f" ({', '.join(r.overrides)})" if r.overrides else "")
-        estimator = r.reference_estimator.replace("multiple_only", "multiple - single")
-        extra = "  (only with --rows)" if r in EXTRA_ROWS else ""
-        lines.append(f"  {r.name:12s} IVROM {model:30s} against Mitsuba's {estimator}{extra}")
-    return "\n".join(lines)
-
-
-def _print_table(comparison) -> None:
-    cols = ("relmse", "relmse_floor", "flip_hdr", "ssim", "delta_e2000_mean", "energy_ratio")
-    print(f"{'row':12s} " + " ".join(f"{c:>16s}" for c in cols))
-    for r in comparison.rows:
-        vals = []
-        for c in cols:
-            v = r.metrics.get(c)
-            vals.append(f"{'–' if v is None else f'{v:.4g}':>16s}")
-        print(f"{r.name:12s} " + " ".join(vals))
-
-
-def _mask_channel(channels: dict, path: Path, shape: tuple[int, ...]) -> Any:
-    """The file's mask channel (``mask.Y``) as a boolean (H, W) array, or None without one."""
-    import numpy as np
-
-    from experiments.comparison.metrics import MASK_CHANNEL
-
-    if MASK_CHANNEL not in channels:
-        return None
-    mask = np.asarray(channels[MASK_CHANNEL])
-    if mask.shape != shape[:2]:
-        raise InputError(f"EXR file {path}: its mask is {mask.shape}, the images {shape[:2]}")
-    if not np.isfinite(mask).all():
-        raise InputError(f"EXR file {path}: its mask channel has NaN/Inf values")
-    return mask != 0
-
-
-def _metrics_mask(args, ref_ch, test_ch, reference, test) -> tuple[Any, str]:
-    """The pixels ``ivrom metrics`` scores and a phrase saying where they came from."""
-    import numpy as np
-
-    from experiments.comparison.metrics import MASK_CHANNEL, medium_mask
-    from ivrom.exr import read_exr
-
-    if args.mask == "none":
-        return None, "none: every pixel"
-    if args.mask != "auto":
-        channels, _ = read_exr(args.mask)
-        if MASK_CHANNEL not in channels and len(channels) != 1:
-            raise InputError(
-                f"EXR file {args.mask}: no {MASK_CHANNEL!r} channel (and more than one channel)"
-            )
-        one = (
-            channels if MASK_CHANNEL in channels else {MASK_CHANNEL: next(iter(channels.values()))}
-        )
-        return _mask_channel(one, Path(args.mask), reference.shape), f"from {args.mask}"
-    in_ref = _mask_channel(ref_ch, Path(args.reference), reference.shape)
-    in_test = _mask_channel(test_ch, Path(args.test), reference.shape)
-    if in_ref is not None and in_test is not None and (in_ref != in_test).any():
-        raise InputError(
-            f"{args.reference} and {args.test} carry different mask channels; pass --mask FILE "
-            "or --mask none"
-        )
-    if in_ref is not None or in_test is not None:
-        return (
-            in_ref if in_ref is not None else in_test
-        ), "auto: the files' mask channel, compare's"
-    # compare's mask is IVROM's absorption image or the reference's multiple scattering being
-    # non-zero; without a mask channel the test image stands in for the absorption image.
-    rgb = np.stack([ref_ch[c] for c in "RGB"], axis=-1) if "R" in ref_ch else reference
-    return medium_mask(rgb, test), "auto: where the reference's R,G,B or the test is non-zero"
-
-
-def _metrics_budget(args: argparse.Namespace) -> None:
-    """Refuse before reading a pixel where the files' headers declare more than the metrics fit
-    in memory (each file read, then :data:`ivrom.budget.BYTES_PER_PIXEL_METRICS` a pixel)."""
-    from ivrom.budget import BYTES_PER_PIXEL_METRICS, Estimate, check, set_memory_limit
-    from ivrom.exr import BYTES_PER_VALUE_READ, exr_size
-
-    set_memory_limit(args.max_memory)
-    files = [args.reference, args.test] + ([args.mask] if args.mask not in ("auto", "none") else [])
-    sizes = [exr_size(f) for f in files]
-    pixels = max(h * w for h, w, _ in sizes)
-    read = sum(h * w * c for h, w, c in sizes) * BYTES_PER_VALUE_READ
-    check(
-        Estimate(
-            what=f"metrics of {args.reference} and {args.test}",
-            bytes=read + BYTES_PER_PIXEL_METRICS * pixels,
-            detail=f"{pixels} pixels",
-        )
-    )
-
-
-def _cmd_metrics(args: argparse.Namespace) -> int:
-    from experiments.comparison.metric_registry import metric
-    from experiments.comparison.metrics import compute_floors, compute_metrics
-    from ivrom.exr import read_exr, read_rgb
-
-    _metrics_budget(args)
-    ref_ch, _ = read_exr(args.reference)
-    test_ch, _ = read_exr(args.test)
-    prefix = "" if args.estimator == "rgb" else f"{args.estimator}."
-    stderr_prefix = "multiple_stderr." if args.estimator == "rgb" else f"{args.estimator}_stderr."
-    reference = read_rgb(ref_ch, prefix, where=f"EXR file {args.reference}")
-    test = read_rgb(test_ch, args.test_prefix, where=f"EXR file {args.test}")
-    if reference.shape != test.shape:
-        raise InputError(
-            f"images differ in shape: {args.reference} is {reference.shape[1]}×"
-            f"{reference.shape[0]}, {args.test} is {test.shape[1]}×{test.shape[0]}"
-        )
-    stderr = None
-    if all(f"{stderr_prefix}{c}" in ref_ch for c in "RGB"):
-        stderr = read_rgb(ref_ch, stderr_prefix)
-    mask, mask_source = _metrics_mask(args, ref_ch, test_ch, reference, test)
-    values = compute_metrics(reference, test, reference_stderr=stderr, mask=mask)
-    floors = {}
-    if stderr is not None:
-        floors = compute_floors(reference, reference_stderr=stderr, mask=mask)
-    pixels = reference.shape[0] * reference.shape[1] if mask is None else int(mask.sum())
-    result = {
-        "reference": str(args.reference),
-        "test": str(args.test),
-        "mask": mask_source,
-        "mask_pixels": pixels,
-        "metrics": values,
-        "floors": floors or None,
-    }
-    if args.json:
-        print(json.dumps(result, indent=2))
-    else:
-        for key, value in values.items():
-            floor = floors.get(f"{key}_floor")
-            shown = "unknown (no stderr channels)" if value is None else f"{value:.6g}"
-            # A higher-is-better metric's floor is a ceiling: the best a perfect image reaches.
-            extra = f"   {metric(key).floor_word} {floor:.4g}" if floor is not None else ""
-            print(f"{key:20s} {shown}{extra}")
-        print(f"{'mask':20s} {pixels} pixels ({mask_source})")
-        if stderr is None:
-            print("noise floors: unknown (the reference has no stderr channels)", file=sys.stderr)
-    return 0
-
-
 def add_experiment_command(sub, name: str) -> None:
     """Register the comparator's command ``name`` on the ``ivrom`` parser's subparsers, with
-    those that share its module (``sweep`` and ``plot``); only its module is imported."""
-    _REGISTER[name](sub)
+    those that share its registration (``sweep`` and ``plot``); only its group is imported."""
+    _GROUP[name]()[name](sub)
 
 
 def add_experiment_commands(sub) -> None:
     """Register every command of :data:`COMMANDS`, each once, in that order."""
     done: set = set()
     for name in COMMANDS:
-        if _REGISTER[name] not in done:
-            done.add(_REGISTER[name])
-            _REGISTER[name](sub)
+        register = _GROUP[name]()[name]
+        if register not in done:
+            done.add(register)
+            register(sub)
 
 
-def add_compare_command(sub) -> None:
-    """Register ``compare``."""
-    from reference.cli import add_reference_flags
+def _comparison() -> dict[str, Callable]:
+    from experiments.comparison.cli import REGISTER
 
-    p = sub.add_parser(
-        "compare",
-        help="the main job: IVROM's decomposed rows against the Mitsuba reference, with a report",
-        description=_compare_description(),
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    add_scene_arguments(p, optional=True)
-    p.add_argument("--out", help="output folder (default results/SCENE-HASH)")
-    p.add_argument("--rows", help="comma-separated rows (default: all)")
-    p.add_argument(
-        "--refine",
-        type=positive_int,
-        metavar="M",
-        help="render IVROM at refinement level M (ivrom.refine; cost about M^3; default: the "
-        "scene's)",
-    )
-    add_reference_flags(p, no_cache="render the reference anew")
-    p.add_argument("--json", action="store_true", help="print metrics.json on stdout")
-    p.set_defaults(func=_cmd_compare)
+    return REGISTER
 
 
-def _add_converge_command(sub) -> None:
-    from experiments.convergence.converge import add_converge_command
+def _convergence() -> dict[str, Callable]:
+    from experiments.convergence.cli import REGISTER
 
-    add_converge_command(sub)
-
-
-def _add_sweep_commands(sub) -> None:
-    from experiments.studies.sweep import add_sweep_commands
-
-    add_sweep_commands(sub)
+    return REGISTER
 
 
-def _add_stress_command(sub) -> None:
-    from experiments.checks.stress import add_stress_command
+def _studies() -> dict[str, Callable]:
+    from experiments.studies.cli import REGISTER
 
-    add_stress_command(sub)
-
-
-def _add_heldout_command(sub) -> None:
-    from experiments.studies.heldout import add_heldout_command
-
-    add_heldout_command(sub)
+    return REGISTER
 
 
-def _add_study_command(sub) -> None:
-    from experiments.studies.study import add_study_command
+def _checks() -> dict[str, Callable]:
+    from experiments.checks.cli import REGISTER
 
-    add_study_command(sub)
-
-
-def add_metrics_command(sub) -> None:
-    """Register ``metrics``."""
-    p = sub.add_parser(
-        "metrics",
-        help="every metric between two EXR files (reference first)",
-        description="Every metric of ivrom compare (relMSE, SMAPE, SSIM, HDR- and LDR-FLIP, "
-        "CIEDE2000, energy) between a reference EXR and a test EXR, with noise floors where the "
-        "reference has *_stderr channels (docs/comparison.md).",
-    )
-    p.add_argument("reference", help="reference EXR (with *_stderr channels for noise floors)")
-    p.add_argument("test", help="test EXR")
-    p.add_argument(
-        "--estimator",
-        choices=("rgb", "single", "multiple", "multiple_only"),
-        default="rgb",
-        help="reference channels: R,G,B (default) or an estimator's",
-    )
-    p.add_argument("--test-prefix", default="", help="test channel prefix, e.g. direct.")
-    p.add_argument(
-        "--mask",
-        default="auto",
-        metavar="auto|none|FILE",
-        help="pixels scored: auto (default) compare's medium mask, from the files' mask.Y "
-        "channel (compare writes it) or else where the reference's R,G,B or the test is "
-        "non-zero; none: every pixel; FILE: an EXR's mask.Y (or only) channel, non-zero = scored",
-    )
-    p.add_argument(
-        "--max-memory",
-        type=parse_size,
-        metavar="SIZE",
-        help="refuse files whose metrics need more than SIZE (default: the available memory)",
-    )
-    p.add_argument("--json", action="store_true", help="print JSON on stdout")
-    p.set_defaults(func=_cmd_metrics)
+    return REGISTER
 
 
-def add_bench_command(sub) -> None:
-    """Register ``bench``."""
-    from reference.cli import _add_cache_dir
+def _performance() -> dict[str, Callable]:
+    from experiments.performance.cli import REGISTER
 
-    p = sub.add_parser(
-        "bench", help="timings: the paper workload, time against error, skipping, scaling"
-    )
-    p.add_argument("--quick", action="store_true", help="a small version (under 3 minutes)")
-    p.add_argument("--out", help="output folder (default results/bench-full or bench-quick)")
-    _add_cache_dir(p)
-    p.add_argument(
-        "--sections",
-        type=_bench_sections,
-        help="comma-separated sections to run (default: all): "
-        "paper, tve, skipping, scaling, speed, peers, candidates; plots need the first four",
-    )
-    p.add_argument("--json", action="store_true", help="print bench.json on stdout")
-    p.set_defaults(func=_cmd_bench)
+    return REGISTER
 
 
-def add_regress_command(sub) -> None:
-    """Register ``regress``."""
-    from reference.cli import _add_cache_dir
-
-    p = sub.add_parser(
-        "regress",
-        help="re-run the stored metric baselines; exit 1 if a metric moved beyond its noise",
-        description="Re-run every case of a suite of stored metric baselines "
-        "(experiments/baselines/SUITE) and check each metric within the reference's measured "
-        "noise. Prints the metrics out of tolerance and a one-line summary (--verbose: every "
-        "metric); exit status 1 if one moved (docs/regression.md).",
-    )
-    p.add_argument("--suite", default="default", help="suite folder name (default: default)")
-    p.add_argument(
-        "--baselines", type=Path, help="folder holding the suites (default: experiments/baselines)"
-    )
-    p.add_argument("--case", action="append", default=[], help="only this case (repeatable)")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a key of every case's scene, to see what a change does (not with --update)",
-    )
-    p.add_argument("--update", action="store_true", help="rewrite the baselines, print changes")
-    p.add_argument("--variant", help="Mitsuba variant (default: the baseline's where it works)")
-    p.add_argument("--threads", type=positive_int, help="DrJit threads")
-    p.add_argument(
-        "--no-cache", action="store_true", help="render every reference anew, store nothing"
-    )
-    _add_cache_dir(p)
-    p.add_argument(
-        "--verbose",
-        action="store_true",
-        help="every metric, changed image and note, not only failures",
-    )
-    p.add_argument("--junit", metavar="FILE", help="also write the checks as JUnit XML (for CI)")
-    p.add_argument("--json", action="store_true", help="print the report as JSON on stdout")
-    p.set_defaults(func=_cmd_regress)
-
-
-def _bench_sections(text: str) -> tuple[str, ...]:
-    """``--sections``: known section names, in the bench's order."""
-    from experiments.performance.bench import SECTIONS
-
-    names = {n.strip() for n in text.split(",") if n.strip()}
-    unknown = sorted(names - set(SECTIONS))
-    if unknown or not names:
-        raise argparse.ArgumentTypeError(
-            f"unknown bench section(s) {', '.join(unknown) or '(none given)'} "
-            f"(choose from {', '.join(SECTIONS)})"
-        )
-    return tuple(n for n in SECTIONS if n in names)
-
-
-def _cmd_bench(args: argparse.Namespace) -> int:
-    from experiments.performance.bench import PRESETS, SECTIONS, run_bench, summary_lines
-    from reference.context import ReferenceContext
-
-    cfg = PRESETS["quick" if args.quick else "full"]
-    out = Path(args.out or f"results/bench-{cfg.name}")
-    make_output_folder(out)
-    check_writable(out / "bench.json")
-    context = ReferenceContext.from_args(args)
-    data = run_bench(cfg, out, context=context, sections=args.sections or SECTIONS)
-    if args.json:
-        print(json.dumps(data, indent=2))
-    else:
-        print("\n".join(summary_lines(data)))
-        print(f"wrote {out}/bench.json and PNG plots", file=sys.stderr)
-    return 0
-
-
-def _cmd_regress(args: argparse.Namespace) -> int:
-    from experiments.checks.regress import (
-        default_baselines_dir,
-        format_report,
-        junit_xml,
-        run_regress,
-    )
-    from ivrom.atomic import write_text_atomic
-    from reference.context import ReferenceContext
-
-    root = args.baselines if args.baselines is not None else default_baselines_dir()
-    junit = check_writable(args.junit) if args.junit else None
-    report = run_regress(
-        root / args.suite,
-        update=args.update,
-        cases=args.case,
-        overrides=args.overrides,
-        context=ReferenceContext.from_args(args),
-    )
-    if junit is not None:
-        write_text_atomic(junit, junit_xml(report))
-    if args.json:
-        print(json.dumps(report.to_json(), indent=2))
-    else:
-        print("\n".join(format_report(report, verbose=args.verbose)))
-    return 1 if report.failed else 0
-
-
-def add_calibrate_command(sub) -> None:
-    """Register ``calibrate`` (its work lives in :mod:`experiments.studies.calibrate`)."""
-    from reference.cli import add_reference_flags
-
-    p = sub.add_parser(
-        "calibrate",
-        help="fit IVROM's parameters to Mitsuba's multiple scattering; score held-out views",
-        description=(
-            "Fit ivrom.w_direct, ivrom.w_indirect, transfer.sigma_i_ratio, "
-            "ivrom.specular_exponent and ivrom.indirect_post to the reference's multiple "
-            "scattering on training views (bounded Powell), report the held-out views' error "
-            "before and after next to the noise floor and the Blinn-Phong baseline, and write "
-            "the calibrated scene as TOML. VIEWS: comma-separated BETA (degrees, at the "
-            "scene's alpha) or ALPHA/BETA items, optionally prefixed 'beta:', e.g. "
-            "beta:0,90,180 or -90/0,-60/90 (a list that starts with a minus needs the = form, "
-            "--test-views=-90/45)."
-        ),
-    )
-    add_scene_arguments(p)
-    p.add_argument("--train-views", metavar="VIEWS", help="training views (default beta:0,90,180)")
-    p.add_argument("--test-views", metavar="VIEWS", help="held-out views (default beta:45,135,270)")
-    p.add_argument(
-        "--objective",
-        choices=("relmse", "flip"),
-        default="relmse",
-        help="mean relMSE or HDR-FLIP over the training views (default relmse)",
-    )
-    p.add_argument("--out", help="calibrated scene TOML (default SCENE-calibrated.toml)")
-    p.add_argument(
-        "--max-evals",
-        type=positive_int,
-        default=200,
-        help="evaluation cap of each Powell run (default 200)",
-    )
-    add_reference_flags(p, no_cache="render the references anew")
-    p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
-    p.set_defaults(func=_cmd_calibrate)
-
-
-def _cmd_calibrate(args: argparse.Namespace) -> int:
-    from experiments.studies.calibrate import (
-        CalibrationSettings,
-        calibrate,
-        default_views,
-        parse_views,
-        summary_lines,
-    )
-    from ivrom.atomic import check_outputs, write_text_atomic
-    from reference.cli import reference_settings
-    from reference.context import ReferenceContext
-
-    scene = scene_from_args(args)
-    train, test = default_views(scene)
-    alpha = scene.camera.alpha_deg
-    if args.train_views is not None:
-        train = parse_views(args.train_views, alpha, where="--train-views")
-    if args.test_views is not None:
-        test = parse_views(args.test_views, alpha, where="--test-views")
-    out = Path(args.out or f"{scene.name}-calibrated.toml")
-    check_outputs([out], input_paths(args, scene))
-    settings = CalibrationSettings(
-        train_views=train,
-        test_views=test,
-        objective=args.objective,
-        reference=reference_settings(args, scene),
-        max_evals=args.max_evals,
-    )
-    result = calibrate(scene, settings, context=ReferenceContext.from_args(args))
-    write_text_atomic(out, result.to_toml(out.parent))
-    data = {**result.to_json(), "output": str(out)}
-    if args.json:
-        print(json.dumps(data, indent=2))
-    else:
-        print("\n".join(summary_lines(result)))
-        print(f"wrote {out}", file=sys.stderr)
-    return 0
-
-
-#: Each command of the comparator and the function that registers it (with its siblings).
-_REGISTER = {
-    "compare": add_compare_command,
-    "converge": _add_converge_command,
-    "sweep": _add_sweep_commands,
-    "plot": _add_sweep_commands,
-    "metrics": add_metrics_command,
-    "bench": add_bench_command,
-    "regress": add_regress_command,
-    "calibrate": add_calibrate_command,
-    "stress": _add_stress_command,
-    "heldout": _add_heldout_command,
-    "study": _add_study_command,
+#: Each command of the comparator and its group's table of registrations (imported when asked).
+_GROUP: dict[str, Callable[[], dict[str, Callable]]] = {
+    "compare": _comparison,
+    "converge": _convergence,
+    "sweep": _studies,
+    "plot": _studies,
+    "metrics": _comparison,
+    "bench": _performance,
+    "regress": _checks,
+    "calibrate": _studies,
+    "stress": _checks,
+    "heldout": _studies,
+    "study": _studies,
 }
 #: The comparator's commands, in the order ``ivrom --help`` lists them.
-COMMANDS = tuple(_REGISTER)
+COMMANDS = tuple(_GROUP)

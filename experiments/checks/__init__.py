@@ -8,9 +8,10 @@ Modules, one per concept:
 - :mod:`~experiments.checks.slab_law`: the slab's multiple-only reflectance in closed form;
 - :mod:`~experiments.checks.white_slab`: the reference's path termination near albedo 1;
 - :mod:`~experiments.checks.transport_models`: the transport-grounded indirect models measured
-  on the slab and the phantom.
+  on the slab and the phantom;
+- :mod:`~experiments.checks.cli`: the commands' registration and their runs.
 
 No module is imported with the package, so that ``ivrom --help`` loads none of their libraries.
 """
 
-__all__ = ["regress", "slab_law", "stress", "transport_models", "white_slab"]
+__all__ = ["cli", "regress", "slab_law", "stress", "transport_models", "white_slab"]

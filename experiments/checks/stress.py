@@ -23,9 +23,7 @@ brightest albedo under the light):
 
 from __future__ import annotations
 
-import json
 import math
-import sys
 import tempfile
 import time
 from collections.abc import Callable, Iterable
@@ -785,32 +783,3 @@ def format_table(data: dict[str, Any], *, verbose: bool = False) -> list[str]:
         + ("" if verbose else " (--verbose: every case)")
     )
     return lines
-
-
-def add_stress_command(sub) -> None:
-    """Register ``stress`` on the ``ivrom`` parser."""
-    p = sub.add_parser(
-        "stress",
-        help="adversarial cases through every model; exit 1 if any invariant breaks",
-    )
-    p.add_argument("--quick", action="store_true", help="the quick catalogue (under a minute)")
-    p.add_argument("--out", help="output folder (default results/stress-full or stress-quick)")
-    p.add_argument("--verbose", action="store_true", help="every case, not only the failing ones")
-    p.add_argument("--json", action="store_true", help="print stress.json on stdout")
-    p.set_defaults(func=_cmd_stress)
-
-
-def _cmd_stress(args) -> int:
-    from ivrom.atomic import check_writable, make_output_folder, write_text_atomic
-
-    out = Path(args.out or f"results/stress-{'quick' if args.quick else 'full'}")
-    make_output_folder(out)
-    target = check_writable(out / "stress.json")
-    data = run_stress(quick=args.quick)
-    write_text_atomic(target, json.dumps(data, indent=2) + "\n")
-    if args.json:
-        print(json.dumps(data, indent=2))
-    else:
-        print("\n".join(format_table(data, verbose=args.verbose)))
-        print(f"wrote {target}", file=sys.stderr)
-    return 0 if data["passed"] else 1

@@ -34,7 +34,6 @@ for the continuum and the row is flagged: add a finer level (``--levels 1,2,4,8`
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import itertools
 import json
@@ -51,7 +50,6 @@ import numpy as np
 
 from experiments.comparison.compare import (
     ALL_ROW_NAMES,
-    ROW_NAMES,
     Comparison,
     compare,
     select_rows,
@@ -68,7 +66,6 @@ from experiments.convergence.continuum import (
     relative_weights,
     split_error,
 )
-from ivrom.atomic import make_output_folder
 from ivrom.errors import InputError
 from ivrom.refinement import MAX_REFINE
 from ivrom.render import check_budget
@@ -87,7 +84,6 @@ __all__ = [
     "Extrapolation",
     "LevelResult",
     "RowConvergence",
-    "add_converge_command",
     "check_levels",
     "converge",
     "converge_schema",
@@ -856,86 +852,3 @@ def format_table(convergence: Convergence) -> list[str]:
             "(no model error resolved at this spp)"
         )
     return lines
-
-
-# --------------------------------------------------------------------------------------------
-# Command line
-def add_converge_command(sub) -> None:
-    """Register ``converge`` on the ``ivrom`` parser."""
-    from ivrom.arguments import add_scene_arguments
-    from reference.cli import add_reference_flags
-
-    p = sub.add_parser(
-        "converge",
-        help="split each row's error into model and discretization by refining IVROM's grids",
-        description=(
-            "Render every comparison row with ivrom.refine = m at each level against one Mitsuba "
-            "reference and extrapolate the row's images to m → ∞ (Richardson, the order fitted "
-            "from the levels): the continuum image against the reference is the optical "
-            "model's error, each level against the continuum its discretization. Rows: "
-            + ", ".join(ROW_NAMES)
-            + " (opt-in: "
-            + ", ".join(n for n in ALL_ROW_NAMES if n not in ROW_NAMES)
-            + "). Writes converge.json, continuum-ROW.exr and converge-ROW.png/.svg per row."
-        ),
-    )
-    add_scene_arguments(p, optional=True)
-    p.add_argument(
-        "--levels",
-        default=",".join(str(m) for m in DEFAULT_LEVELS),
-        help="refinement levels, increasing with a constant ratio (default 1,2,4,8; cost ≈ m³)",
-    )
-    p.add_argument(
-        "--rows",
-        help=f"comma-separated rows (default: {', '.join(ROW_NAMES)}; any of "
-        f"{', '.join(ALL_ROW_NAMES)})",
-    )
-    p.add_argument("--out", help="output folder (default results/SCENE-converge-HASH)")
-    add_reference_flags(p, no_cache="render the reference anew (once), store nothing")
-    p.add_argument("--json", action="store_true", help="print converge.json on stdout")
-    p.set_defaults(func=_cmd_converge)
-
-
-def _cmd_converge(args: argparse.Namespace) -> int:
-    from ivrom.arguments import input_paths, scene_from_args
-    from ivrom.atomic import check_outputs, write_text_atomic
-    from reference.cli import reference_settings
-
-    # Every input is checked before the output folder exists: bad input leaves no files.
-    levels = parse_levels(args.levels)
-    rows = [r.strip() for r in args.rows.split(",")] if args.rows else None
-    select_rows(rows)
-    scene = scene_from_args(args)
-    for m in levels:
-        scene.with_overrides([f"ivrom.refine={m}"])
-    settings = reference_settings(args, scene)
-    out = Path(args.out or f"results/{scene.name}-converge-{scene.content_hash()}")
-    make_output_folder(out)
-    check_outputs([out / "converge.json"], input_paths(args, scene))
-    result = converge(
-        scene,
-        levels=levels,
-        rows=rows,
-        settings=settings,
-        cache_dir=args.cache_dir,
-        use_cache=not args.no_cache,
-        variant=args.variant,
-        threads=args.threads,
-    )
-    write_continuum_images(result, out)
-    write_plots(result, out)
-    data = result.to_json()
-    import jsonschema
-
-    jsonschema.validate(data, converge_schema())
-    text = json.dumps(data, indent=2)
-    write_text_atomic(out / "converge.json", text + "\n")
-    if args.json:
-        print(text)
-    else:
-        print("\n".join(format_table(result)))
-        print(
-            f"wrote {out}/converge.json, continuum-ROW.exr and converge-ROW.png/.svg",
-            file=sys.stderr,
-        )
-    return 0

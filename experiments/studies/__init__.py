@@ -11,9 +11,10 @@ Modules, one per concept:
 - :mod:`~experiments.studies.heldout`: each indirect model fitted on half of a sweep's
   conditions and scored on the other half;
 - :mod:`~experiments.studies.calibrate`: IVROM's free parameters fitted to Mitsuba's multiple
-  scattering.
+  scattering;
+- :mod:`~experiments.studies.cli`: the commands' registration and their runs.
 
 No module is imported with the package, so that ``ivrom --help`` loads none of their libraries.
 """
 
-__all__ = ["calibrate", "heldout", "study", "sweep", "sweep_results", "tracking"]
+__all__ = ["calibrate", "cli", "heldout", "study", "sweep", "sweep_results", "tracking"]

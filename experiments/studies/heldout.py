@@ -30,8 +30,6 @@ Each model is also scored, before and after, on the semi-infinite slab's closed 
 
 from __future__ import annotations
 
-import json
-import sys
 import time
 import tomllib
 from dataclasses import dataclass
@@ -55,7 +53,6 @@ if TYPE_CHECKING:
 
 __all__ = [
     "MODEL_PARAMETERS",
-    "add_heldout_command",
     "heldout",
     "summary_lines",
     "sweep_base_scene",
@@ -290,47 +287,3 @@ def summary_lines(result: dict[str, Any]) -> list[str]:
             )
             lines.append(f"  slab law (model / closed form) {pairs}")
     return lines
-
-
-def add_heldout_command(sub) -> None:
-    """Register ``heldout`` on the ``ivrom`` parser."""
-    p = sub.add_parser(
-        "heldout",
-        help="fit each indirect model on half of a tracking sweep's conditions, score the rest",
-    )
-    p.add_argument("sweep", help="a finished sweep folder (e.g. results/tracking)")
-    p.add_argument("--models", default=",".join(MODEL_PARAMETERS), help="comma-separated models")
-    p.add_argument("--max-evals", type=int, default=60, help="evaluation cap per model (60)")
-    p.add_argument("--out", help="write the result as JSON here (atomically)")
-    p.add_argument("--cache-dir", help="the reference cache the sweep used")
-    p.add_argument(
-        "--engine",
-        choices=("numpy", "fused"),
-        help="render with this engine (default: the sweep's; the same images to float32 "
-        "rounding, and numpy needs no kernels compiled)",
-    )
-    p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
-    p.set_defaults(func=_cmd_heldout)
-
-
-def _cmd_heldout(args) -> int:
-    from ivrom.atomic import check_writable, write_text_atomic
-    from reference.context import ReferenceContext
-
-    if args.max_evals < 1:
-        raise InputError("--max-evals must be at least 1")
-    target = check_writable(args.out) if args.out else None
-    models = tuple(m.strip() for m in args.models.split(",") if m.strip())
-    context = ReferenceContext.from_args(args)
-    data = heldout(
-        args.sweep, models, max_evals=args.max_evals, context=context, engine=args.engine
-    )
-    if target is not None:
-        write_text_atomic(target, json.dumps(data, indent=1) + "\n")
-    if args.json:
-        print(json.dumps(data, indent=2))
-    else:
-        print("\n".join(summary_lines(data)))
-        if target is not None:
-            print(f"wrote {target}", file=sys.stderr)
-    return 0

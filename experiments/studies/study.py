@@ -51,7 +51,6 @@ __all__ = [
     "FAMILY_DIR",
     "STUDY_FILE",
     "TARGET",
-    "add_study_command",
     "family_files",
     "group_scores",
     "heldout_scores",
@@ -551,73 +550,3 @@ def run_study(
     }
     write_study(out, result, records)
     return result
-
-
-# -- command line -------------------------------------------------------------------------------
-def add_study_command(sub) -> None:
-    """Register ``study`` on the ``ivrom`` parser's subparsers."""
-    import argparse
-
-    from reference.cli import _add_cache_dir
-    from reference.variant import VARIANTS
-
-    p = sub.add_parser(
-        "study",
-        help="every indirect model against multiple - single on the study suite's families",
-        description=(
-            "Run every family of experiments/sweeps/study/ as a sweep (resuming finished points) "
-            "and score each indirect model of ivrom.render.INDIRECT_MODELS against Mitsuba's "
-            "multiple - single estimator (and ivrom against multiple): per family, overall and "
-            "leave-one-family-out held out. Writes study.json and study-MODEL.png into --out "
-            "(docs/tracking.md#the-study-suite)."
-        ),
-    )
-    p.add_argument("--out", type=Path, help="output folder (default results/study[-quick])")
-    p.add_argument("--quick", action="store_true", help="first and last value per axis, 32 spp")
-    p.add_argument("--families", help=f"comma-separated (default all: {', '.join(family_files())})")
-    p.add_argument("--fresh", action="store_true", help="start over: delete the families' results")
-    p.add_argument("--workers", type=int, help="workers of the embedded Dask cluster")
-    p.add_argument("--threads", type=int, help="DrJit/IVROM threads per point")
-    p.add_argument("--variant", choices=VARIANTS, help="Mitsuba variant (default: probe)")
-    _add_cache_dir(p)
-    p.add_argument(
-        "--progress",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="progress bars on stderr (default: if a terminal)",
-    )
-    p.add_argument("--json", action="store_true", help="print study.json on stdout")
-    p.set_defaults(func=_cmd_study)
-
-
-def _cmd_study(args) -> int:
-    from reference.context import ReferenceContext
-
-    for flag in ("workers", "threads"):
-        value = getattr(args, flag)
-        if value is not None and value < 1:
-            raise InputError(f"--{flag}: expected a positive integer, got {value}")
-    from ivrom.atomic import check_output_folder, check_outputs
-
-    select_families(args.families)
-    out = check_output_folder(
-        args.out or Path("results") / ("study-quick" if args.quick else "study")
-    )
-    if out.is_dir():
-        # Before the first point: a study.json or figure that is a link, a FIFO or a folder.
-        figures = [out / f"study-{m}.{ext}" for m in scored_models() for ext in ("png", "svg")]
-        check_outputs([out / STUDY_FILE, *figures])
-    result = run_study(
-        out,
-        families=args.families,
-        quick=args.quick,
-        fresh=args.fresh,
-        workers=args.workers,
-        context=ReferenceContext.from_args(args),
-    )
-    if args.json:
-        print(json.dumps(result, indent=2))
-    else:
-        print("\n".join(summary_lines(result)))
-    print(f"wrote {out / STUDY_FILE} and study-MODEL.png in {out}", file=sys.stderr)
-    return 1 if result["run"]["failed"] else 0
