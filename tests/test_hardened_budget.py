@@ -278,7 +278,7 @@ def test_a_dicom_series_claiming_huge_slices_is_refused_before_allocating(tmp_pa
     ],
 )
 def test_a_sweep_s_points_are_counted_before_they_are_listed(tmp_path, capsys, axes, mode, ok):
-    from experiments.studies.sweep import load_sweep
+    from experiments.studies.sweep.spec import load_sweep
 
     lines = ['base = "slab"', f'mode = "{mode}"', "[axes]"]
     lines += [f'"{k}" = {v}' for k, v in axes.items()]
@@ -610,7 +610,7 @@ def test_the_dashboard_binds_loopback_only(monkeypatch):
 
     import distributed
 
-    from experiments.studies import sweep
+    from experiments.studies.sweep import driver
 
     seen = {}
 
@@ -623,7 +623,7 @@ def test_the_dashboard_binds_loopback_only(monkeypatch):
 
     monkeypatch.setattr(distributed, "LocalCluster", fake_cluster)
     monkeypatch.setattr(importlib.util, "find_spec", lambda name: object())
-    with pytest.raises(Stop), sweep._client(None, 1, True):
+    with pytest.raises(Stop), driver._client(None, 1, True):
         pass
     host, _, port = seen["dashboard_address"].rpartition(":")
     assert host == "127.0.0.1" and port == "0" and seen["host"] == "127.0.0.1"

@@ -489,7 +489,7 @@ def test_a_non_utf8_volume_name_hashes_and_renders(tmp_path, capsys):
 # -- heldout and the sweep's base folder ------------------------------------------------------
 def test_heldout_resolves_a_sweep_s_relative_volume_where_its_base_scene_was(tmp_path, monkeypatch):
     from experiments.studies.heldout import sweep_base_scene
-    from experiments.studies.sweep import load_sweep
+    from experiments.studies.sweep.spec import load_sweep
 
     (tmp_path / "data").mkdir()
     np.save(tmp_path / "data" / "v.npy", np.ones((4, 5, 6), np.float32))
@@ -508,7 +508,7 @@ def test_heldout_resolves_a_sweep_s_relative_volume_where_its_base_scene_was(tmp
 def test_a_closing_cluster_is_quiet_and_the_levels_come_back():
     import logging
 
-    from experiments.studies.sweep import _SHUTDOWN_LOGGERS, _quiet_shutdown
+    from experiments.studies.sweep.driver import _SHUTDOWN_LOGGERS, _quiet_shutdown
 
     class NoWorkers:
         def run(self, fn):

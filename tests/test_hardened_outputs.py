@@ -17,7 +17,7 @@ import pytest
 from hardened import one_line_error as _one_line_error
 from test_sweep import sweep_file
 
-from experiments.studies.sweep_results import LOCK_FILE, lock_sweep_folder
+from experiments.studies.sweep.results import LOCK_FILE, lock_sweep_folder
 from ivrom.cli import main
 
 VARIANT = "llvm_ad_rgb"
@@ -357,7 +357,7 @@ def test_a_second_sweep_on_one_folder_is_refused_naming_the_holder(tmp_path, cap
         [
             sys.executable,
             "-c",
-            "import sys; from experiments.studies.sweep_results import lock_sweep_folder\n"
+            "import sys; from experiments.studies.sweep.results import lock_sweep_folder\n"
             f"with lock_sweep_folder({str(out)!r}):\n"
             "    print('locked', flush=True); sys.stdin.read()",
         ],

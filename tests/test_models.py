@@ -244,7 +244,7 @@ def test_the_alternatives_are_opt_in_rows():
 def test_a_sweep_file_names_its_opt_in_rows(tmp_path, capsys):
     from pathlib import Path
 
-    from experiments.studies.sweep import load_sweep
+    from experiments.studies.sweep.spec import load_sweep
     from ivrom.cli import main
     from ivrom.errors import InputError
 

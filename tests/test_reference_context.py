@@ -13,7 +13,8 @@ from experiments.comparison.compare import compare
 from experiments.performance.bench import run_bench
 from experiments.studies.calibrate import calibrate, score_views
 from experiments.studies.heldout import heldout
-from experiments.studies.sweep import run_point, run_sweep
+from experiments.studies.sweep.driver import run_sweep
+from experiments.studies.sweep.worker import run_point
 from ivrom.cli import _parser
 from reference import ReferenceContext, reference_cached
 

@@ -16,14 +16,10 @@ from hardened import one_line_error
 
 from experiments.comparison.metrics import compute_metrics
 from experiments.studies import study
-from experiments.studies.sweep import (
-    RESULTS_FILE,
-    SPEC_FILE,
-    load_sweep,
-    pending_points,
-    pixel_statistics,
-    point_scene,
-)
+from experiments.studies.sweep.driver import pending_points
+from experiments.studies.sweep.results import RESULTS_FILE, SPEC_FILE
+from experiments.studies.sweep.spec import load_sweep, point_scene
+from experiments.studies.sweep.worker import pixel_statistics
 from ivrom.cli import main
 from ivrom.volume import GENERATORS, ct_head, layers, shepp_logan_3d
 

@@ -17,14 +17,9 @@ import numpy as np
 import pytest
 
 from experiments.comparison.compare import ROW_NAMES
-from experiments.studies.sweep import (
-    RESULTS_FILE,
-    SPEC_FILE,
-    load_sweep,
-    point_id,
-    read_results,
-    run_sweep,
-)
+from experiments.studies.sweep.driver import run_sweep
+from experiments.studies.sweep.results import RESULTS_FILE, SPEC_FILE, read_results
+from experiments.studies.sweep.spec import load_sweep, point_id
 from experiments.studies.tracking import analyse, plot_tracking
 from ivrom.cli import main
 from ivrom.errors import InputError

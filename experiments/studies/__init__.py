@@ -3,8 +3,8 @@ and calibration (``ivrom sweep``, ``plot``, ``study``, ``heldout``, ``calibrate`
 
 Modules, one per concept:
 
-- :mod:`~experiments.studies.sweep`: the sweep file format, its Dask worker and driver;
-- :mod:`~experiments.studies.sweep_results`: a sweep's output folder;
+- :mod:`~experiments.studies.sweep`: the sweep machinery: its file format, the Dask worker and
+  driver, the output folder;
 - :mod:`~experiments.studies.tracking`: how well IVROM's parts follow Mitsuba's estimators
   across a sweep (``ivrom plot``);
 - :mod:`~experiments.studies.study`: every indirect model scored on the study suite's families;
@@ -17,4 +17,4 @@ Modules, one per concept:
 No module is imported with the package, so that ``ivrom --help`` loads none of their libraries.
 """
 
-__all__ = ["calibrate", "cli", "heldout", "study", "sweep", "sweep_results", "tracking"]
+__all__ = ["calibrate", "cli", "heldout", "study", "sweep", "tracking"]

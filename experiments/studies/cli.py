@@ -102,7 +102,7 @@ def add_sweep_commands(sub) -> None:
     """Register ``sweep`` and ``plot`` on the ``ivrom`` parser's subparsers."""
     import argparse
 
-    from experiments.studies.sweep import default_workers
+    from experiments.studies.sweep.driver import default_workers
     from reference.cli import _add_cache_dir
     from reference.variant import VARIANTS
 
@@ -165,7 +165,9 @@ def add_sweep_commands(sub) -> None:
 
 
 def _cmd_sweep(args) -> int:
-    from experiments.studies.sweep import RESULTS_FILE, SPEC_FILE, load_sweep, run_sweep
+    from experiments.studies.sweep.driver import run_sweep
+    from experiments.studies.sweep.results import RESULTS_FILE, SPEC_FILE
+    from experiments.studies.sweep.spec import load_sweep
     from ivrom.atomic import check_outputs, make_output_folder
     from reference.context import ReferenceContext
 

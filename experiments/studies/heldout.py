@@ -10,8 +10,8 @@ tracking numbers are reported on the *held-out* ones, before (the scene's parame
   is even. Every value of every axis appears in both halves (on ``tracking.toml``: 18 and 18).
 - **Objective**: the mean over the training points of ``(ln E_model − ln E_mitsuba)²``, energies
   being the mean luminances over the medium's pixels that the sweep records
-  (:func:`experiments.studies.sweep.mean_luminance`); it is zero only for a model that tracks with
-  no bias.
+  (:func:`experiments.studies.sweep.worker.mean_luminance`); it is zero only for a model that tracks
+  with no bias.
 - **Fitted keys** (:data:`MODEL_PARAMETERS`, each indirect model's ranges as its record in
   :mod:`ivrom.models` declares them): ``indirect``: ``ivrom.w_indirect`` (0–16, log1p)
   and ``transfer.sigma_i_ratio`` (0–4), with ``ivrom.indirect_post = false``
@@ -41,7 +41,8 @@ import numpy as np
 from experiments.checks.slab_law import slab_law
 from experiments.comparison.compare import medium_mask
 from experiments.studies.calibrate import Parameter
-from experiments.studies.sweep import mean_luminance, point_scene
+from experiments.studies.sweep.spec import point_scene
+from experiments.studies.sweep.worker import mean_luminance
 from experiments.studies.tracking import load_sweep_results
 from ivrom import prepare, render
 from ivrom.errors import InputError

@@ -4,8 +4,9 @@ of scene families beyond the tracking sweep's phantom (issue 25, docs/tracking.m
 Each family is a sweep file of ``experiments/sweeps/study/`` (:func:`family_files`): one kind
 of medium or light (the phase's asymmetry, chromatic albedo, thin shells, layers, several
 materials, a CT volume through a preset, the light's direction, the optical depth) with a few
-points along its own axes. The study runs every family as a sweep (:func:`experiments.studies.sweep.
-run_sweep`, resumable, on one Dask cluster) with one row per model of
+points along its own axes. The study runs every family as a sweep
+(:func:`experiments.studies.sweep.driver.run_sweep`, resumable, on one Dask cluster) with one row
+per model of
 :data:`ivrom.render.INDIRECT_MODELS`, read at run time, and scores (:func:`score_study`):
 
 - every indirect model against Mitsuba's multiple − single estimator, and the whole ``ivrom``
@@ -142,10 +143,10 @@ def run_families(
     fresh : bool
         Delete each family's results first (after a change of the renderer).
     workers : int, optional
-        Workers of the cluster (default :func:`experiments.studies.sweep.default_workers`).
+        Workers of the cluster (default :func:`experiments.studies.sweep.driver.default_workers`).
     context : ReferenceContext, optional
         The reference cache, variant, threads and progress
-        (:func:`experiments.studies.sweep.run_sweep`).
+        (:func:`experiments.studies.sweep.driver.run_sweep`).
 
     Returns
     -------
@@ -153,7 +154,8 @@ def run_families(
         Family → the records of its finished points (grid order); and the run's facts:
         ``{"seconds", "points", "ran", "failed"}``.
     """
-    from experiments.studies.sweep import _client, load_sweep, pending_points, run_sweep
+    from experiments.studies.sweep.driver import _client, pending_points, run_sweep
+    from experiments.studies.sweep.spec import load_sweep
     from experiments.studies.tracking import load_sweep_results
     from reference.context import ReferenceContext
 
@@ -230,7 +232,8 @@ def group_scores(points: Sequence[dict[str, Any]]) -> dict[str, Any]:
     points : sequence of dict
         Each with ``e_model`` and ``e_ref`` (the model's and Mitsuba's energies: mean luminance
         over the medium, radiance units, positive) and ``pixel_r``, ``pixel_r_ceiling``,
-        ``relmse`` (float or ``None``: unknown; :func:`experiments.studies.sweep.pixel_statistics`).
+        ``relmse`` (float or ``None``: unknown;
+        :func:`experiments.studies.sweep.worker.pixel_statistics`).
 
     Returns
     -------
@@ -256,8 +259,8 @@ def group_scores(points: Sequence[dict[str, Any]]) -> dict[str, Any]:
 
 
 def _scaled_relmse(terms: Sequence[float] | None, s: float) -> float | None:
-    """relMSE of an image scaled by ``s``: ``s² A − 2 s B + C`` (:func:`experiments.studies.sweep.
-    pixel_statistics`)."""
+    """relMSE of an image scaled by ``s``: ``s² A − 2 s B + C``
+    (:func:`experiments.studies.sweep.worker.pixel_statistics`)."""
     if terms is None:
         return None
     a, b, c = terms
@@ -348,7 +351,7 @@ def score_study(records: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
     Parameters
     ----------
     records : dict
-        Family → its ``ok`` sweep records (:func:`experiments.studies.sweep.run_point`).
+        Family → its ``ok`` sweep records (:func:`experiments.studies.sweep.worker.run_point`).
 
     Returns
     -------

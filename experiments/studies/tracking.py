@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from experiments.figures import plain_text, save_figure
-from experiments.studies.sweep_results import RESULTS_FILE, SPEC_FILE, read_results
+from experiments.studies.sweep.results import RESULTS_FILE, SPEC_FILE, read_results
 from ivrom.atomic import write_text_atomic
 from ivrom.errors import InputError
 from ivrom.models import INDIRECT_MODELS

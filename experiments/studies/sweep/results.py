@@ -1,8 +1,8 @@
 """A sweep's output folder: the spec it ran (``sweep.json``) and its results (``results.jsonl``).
 
-Apart from :mod:`experiments.studies.sweep`, which writes them, so that the analysis of a finished
-sweep (:mod:`experiments.studies.tracking`) reads them without importing the driver, and the driver
-can call the analysis without an import cycle.
+Apart from :mod:`experiments.studies.sweep.driver`, which writes them, so that the analysis of a
+finished sweep (:mod:`experiments.studies.tracking`) reads them without importing the driver, and
+the driver can call the analysis without an import cycle.
 """
 
 from __future__ import annotations
