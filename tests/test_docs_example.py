@@ -1,5 +1,6 @@
-"""The Python example of docs/comparison.md, run as written, and docs/design.md's worked
-example of adding a model, applied as written."""
+"""The Python example of docs/comparison.md, run as written, docs/design.md's worked example of
+adding a model, applied as written, and every file of the tree that README.md and docs/*.md cite,
+there."""
 
 from __future__ import annotations
 
@@ -76,3 +77,59 @@ def test_the_design_pages_model_example_is_the_whole_diff(tmp_path):
         "scene: ivrom.ambient_level must be in [0, 1]",
         "ambient True True",
     ], out.stdout
+
+
+# -- the pages cite files that exist -------------------------------------------------------------
+#: The tree's folders whose files the pages cite, and the kinds of file they cite there.
+CITED = r"(?:ivrom|reference|experiments|tests|docs)/[\w./-]*?\.(?:py|md|toml|json)"
+#: A path in backticks (from the repository's root) or a link's target (from the page's folder).
+_IN_BACKTICKS = re.compile(rf"`[^`\n]*?\b({CITED})(?![\w/])[^`\n]*`")
+_LINK = re.compile(r"\]\(([^)\s#]+)")
+
+
+def cited_paths(page: Path, root: Path = ROOT) -> list[tuple[str, Path]]:
+    """``(as written, path)`` of each file of the tree at ``root`` that ``page`` cites: in
+    backticks (read from ``root``) or as a link (read from the page's folder)."""
+    text = page.read_text()
+    out = [(m.group(1), root / m.group(1)) for m in _IN_BACKTICKS.finditer(text)]
+    for m in _LINK.finditer(text):
+        target = (page.parent / m.group(1)).resolve()
+        if target.is_relative_to(root) and re.fullmatch(CITED, str(target.relative_to(root))):
+            out.append((m.group(1), target))
+    return out
+
+
+def _pages() -> list[Path]:
+    return [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
+
+
+def test_every_file_the_pages_cite_exists():
+    # A module moved or renamed leaves no stale citation in the README or the docs.
+    missing = [
+        f"{page.relative_to(ROOT)}: {written}"
+        for page in _pages()
+        for written, path in cited_paths(page)
+        if not path.is_file()
+    ]
+    assert not missing, missing
+
+
+def test_the_citation_check_sees_a_stale_path(tmp_path):
+    # A check on the checker: both forms are found, a missing file is told apart from one that
+    # exists, and paths outside the cited folders (results/, a URL) are left alone.
+    for existing in ("ivrom/cli.py", "docs/design.md"):
+        (tmp_path / existing).parent.mkdir(exist_ok=True)
+        (tmp_path / existing).write_text("")
+    page = tmp_path / "docs" / "page.md"
+    page.write_text(
+        "see `experiments/no_such_module.py` and `ivrom/cli.py:main`, "
+        "[the design](../docs/design.md#s8), [gone](../tests/test_gone.py), "
+        "`results/x/metrics.json` and [a site](https://example.org/a.py)\n"
+    )
+    found = {written: path.is_file() for written, path in cited_paths(page, tmp_path.resolve())}
+    assert found == {
+        "experiments/no_such_module.py": False,
+        "ivrom/cli.py": True,
+        "../docs/design.md": True,
+        "../tests/test_gone.py": False,
+    }
