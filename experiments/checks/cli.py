@@ -114,7 +114,7 @@ def _cmd_stress(args) -> int:
     return 0 if data["passed"] else 1
 
 
-#: Each command of the group and the function that registers it (with its siblings).
+#: Each command of the group and the function that registers it.
 REGISTER = {
     "regress": add_regress_command,
     "stress": add_stress_command,

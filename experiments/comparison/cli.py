@@ -274,7 +274,7 @@ def add_metrics_command(sub) -> None:
     p.set_defaults(func=_cmd_metrics)
 
 
-#: Each command of the group and the function that registers it (with its siblings).
+#: Each command of the group and the function that registers it.
 REGISTER = {
     "compare": add_compare_command,
     "metrics": add_metrics_command,

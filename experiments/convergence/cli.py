@@ -102,7 +102,7 @@ def _cmd_converge(args: argparse.Namespace) -> int:
     return 0
 
 
-#: Each command of the group and the function that registers it (with its siblings).
+#: Each command of the group and the function that registers it.
 REGISTER = {
     "converge": add_converge_command,
 }

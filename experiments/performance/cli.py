@@ -64,7 +64,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
-#: Each command of the group and the function that registers it (with its siblings).
+#: Each command of the group and the function that registers it.
 REGISTER = {
     "bench": add_bench_command,
 }

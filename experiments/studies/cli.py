@@ -346,7 +346,7 @@ def _cmd_study(args) -> int:
     return 1 if result["run"]["failed"] else 0
 
 
-#: Each command of the group and the function that registers it (with its siblings).
+#: Each command of the group and the function that registers it (``plot`` with ``sweep``).
 REGISTER = {
     "calibrate": add_calibrate_command,
     "sweep": add_sweep_commands,
