@@ -318,7 +318,7 @@ NOT_A_MODEL = {
     ("ivrom/scene.py", "table == 'ivrom'"),
     ("ivrom/scene.py", "path[0] == 'ivrom'"),
     # The bench's renderers: IVROM against its peers.
-    ("experiments/bench.py", "p['renderer'] == 'ivrom'"),
+    ("experiments/performance/bench.py", "p['renderer'] == 'ivrom'"),
 }
 
 

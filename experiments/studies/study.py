@@ -4,8 +4,9 @@ of scene families beyond the tracking sweep's phantom (issue 25, docs/tracking.m
 Each family is a sweep file of ``experiments/sweeps/study/`` (:func:`family_files`): one kind
 of medium or light (the phase's asymmetry, chromatic albedo, thin shells, layers, several
 materials, a CT volume through a preset, the light's direction, the optical depth) with a few
-points along its own axes. The study runs every family as a sweep (:func:`experiments.sweep.
-run_sweep`, resumable, on one Dask cluster) with one row per model of
+points along its own axes. The study runs every family as a sweep
+(:func:`experiments.studies.sweep.driver.run_sweep`, resumable, on one Dask cluster) with one row
+per model of
 :data:`ivrom.render.INDIRECT_MODELS`, read at run time, and scores (:func:`score_study`):
 
 - every indirect model against Mitsuba's multiple − single estimator, and the whole ``ivrom``
@@ -51,7 +52,6 @@ __all__ = [
     "FAMILY_DIR",
     "STUDY_FILE",
     "TARGET",
-    "add_study_command",
     "family_files",
     "group_scores",
     "heldout_scores",
@@ -67,9 +67,9 @@ __all__ = [
 ]
 
 #: The families' sweep files.
-FAMILY_DIR = Path(__file__).parent / "sweeps" / "study"
+FAMILY_DIR = Path(__file__).parent.parent / "sweeps" / "study"
 STUDY_FILE = "study.json"
-SCHEMA_FILE = Path(__file__).parent / "schemas" / "study.schema.json"
+SCHEMA_FILE = Path(__file__).parent.parent / "schemas" / "study.schema.json"
 #: Issue 25's target, on the held-out families: log slope at least this, median ratio within
 #: this range, max / min ratio at most this, median per-pixel r at least this.
 TARGET = {"log_slope": 0.9, "median_ratio": (0.8, 1.25), "ratio_spread": 3.0, "pixel_r": 0.8}
@@ -113,8 +113,9 @@ def scored_models() -> dict[str, str]:
 
 
 def _extra_rows() -> tuple[str, ...]:
-    """The opt-in rows (:data:`experiments.compare.EXTRA_ROWS`) the scored models need."""
-    from experiments.compare import EXTRA_ROWS
+    """The opt-in rows (:data:`experiments.comparison.compare.EXTRA_ROWS`) the scored models
+    need."""
+    from experiments.comparison.compare import EXTRA_ROWS
 
     wanted = scored_models()
     return tuple(r.name for r in EXTRA_ROWS if r.name in wanted)
@@ -142,9 +143,10 @@ def run_families(
     fresh : bool
         Delete each family's results first (after a change of the renderer).
     workers : int, optional
-        Workers of the cluster (default :func:`experiments.sweep.default_workers`).
+        Workers of the cluster (default :func:`experiments.studies.sweep.driver.default_workers`).
     context : ReferenceContext, optional
-        The reference cache, variant, threads and progress (:func:`experiments.sweep.run_sweep`).
+        The reference cache, variant, threads and progress
+        (:func:`experiments.studies.sweep.driver.run_sweep`).
 
     Returns
     -------
@@ -152,8 +154,9 @@ def run_families(
         Family → the records of its finished points (grid order); and the run's facts:
         ``{"seconds", "points", "ran", "failed"}``.
     """
-    from experiments.sweep import _client, load_sweep, pending_points, run_sweep
-    from experiments.tracking import load_sweep_results
+    from experiments.studies.sweep.driver import _client, pending_points, run_sweep
+    from experiments.studies.sweep.spec import load_sweep
+    from experiments.studies.tracking import load_sweep_results
     from reference.context import ReferenceContext
 
     context = context if context is not None else ReferenceContext()
@@ -229,7 +232,8 @@ def group_scores(points: Sequence[dict[str, Any]]) -> dict[str, Any]:
     points : sequence of dict
         Each with ``e_model`` and ``e_ref`` (the model's and Mitsuba's energies: mean luminance
         over the medium, radiance units, positive) and ``pixel_r``, ``pixel_r_ceiling``,
-        ``relmse`` (float or ``None``: unknown; :func:`experiments.sweep.pixel_statistics`).
+        ``relmse`` (float or ``None``: unknown;
+        :func:`experiments.studies.sweep.worker.pixel_statistics`).
 
     Returns
     -------
@@ -238,7 +242,7 @@ def group_scores(points: Sequence[dict[str, Any]]) -> dict[str, Any]:
         "pixel_r_ceiling_median", "relmse_median"}``; ``log_slope`` and ``log_r`` are ``None``
         with fewer than two points or where either energy does not vary.
     """
-    from experiments.heldout import tracking_numbers
+    from experiments.studies.heldout import tracking_numbers
 
     e_model = np.array([p["e_model"] for p in points], float)
     e_ref = np.array([p["e_ref"] for p in points], float)
@@ -255,8 +259,8 @@ def group_scores(points: Sequence[dict[str, Any]]) -> dict[str, Any]:
 
 
 def _scaled_relmse(terms: Sequence[float] | None, s: float) -> float | None:
-    """relMSE of an image scaled by ``s``: ``s² A − 2 s B + C`` (:func:`experiments.sweep.
-    pixel_statistics`)."""
+    """relMSE of an image scaled by ``s``: ``s² A − 2 s B + C``
+    (:func:`experiments.studies.sweep.worker.pixel_statistics`)."""
     if terms is None:
         return None
     a, b, c = terms
@@ -347,7 +351,7 @@ def score_study(records: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
     Parameters
     ----------
     records : dict
-        Family → its ``ok`` sweep records (:func:`experiments.sweep.run_point`).
+        Family → its ``ok`` sweep records (:func:`experiments.studies.sweep.worker.run_point`).
 
     Returns
     -------
@@ -549,73 +553,3 @@ def run_study(
     }
     write_study(out, result, records)
     return result
-
-
-# -- command line -------------------------------------------------------------------------------
-def add_study_command(sub) -> None:
-    """Register ``study`` on the ``ivrom`` parser's subparsers."""
-    import argparse
-
-    from reference.cli import _add_cache_dir
-    from reference.variant import VARIANTS
-
-    p = sub.add_parser(
-        "study",
-        help="every indirect model against multiple - single on the study suite's families",
-        description=(
-            "Run every family of experiments/sweeps/study/ as a sweep (resuming finished points) "
-            "and score each indirect model of ivrom.render.INDIRECT_MODELS against Mitsuba's "
-            "multiple - single estimator (and ivrom against multiple): per family, overall and "
-            "leave-one-family-out held out. Writes study.json and study-MODEL.png into --out "
-            "(docs/tracking.md#the-study-suite)."
-        ),
-    )
-    p.add_argument("--out", type=Path, help="output folder (default results/study[-quick])")
-    p.add_argument("--quick", action="store_true", help="first and last value per axis, 32 spp")
-    p.add_argument("--families", help=f"comma-separated (default all: {', '.join(family_files())})")
-    p.add_argument("--fresh", action="store_true", help="start over: delete the families' results")
-    p.add_argument("--workers", type=int, help="workers of the embedded Dask cluster")
-    p.add_argument("--threads", type=int, help="DrJit/IVROM threads per point")
-    p.add_argument("--variant", choices=VARIANTS, help="Mitsuba variant (default: probe)")
-    _add_cache_dir(p)
-    p.add_argument(
-        "--progress",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="progress bars on stderr (default: if a terminal)",
-    )
-    p.add_argument("--json", action="store_true", help="print study.json on stdout")
-    p.set_defaults(func=_cmd_study)
-
-
-def _cmd_study(args) -> int:
-    from reference.context import ReferenceContext
-
-    for flag in ("workers", "threads"):
-        value = getattr(args, flag)
-        if value is not None and value < 1:
-            raise InputError(f"--{flag}: expected a positive integer, got {value}")
-    from ivrom.atomic import check_output_folder, check_outputs
-
-    select_families(args.families)
-    out = check_output_folder(
-        args.out or Path("results") / ("study-quick" if args.quick else "study")
-    )
-    if out.is_dir():
-        # Before the first point: a study.json or figure that is a link, a FIFO or a folder.
-        figures = [out / f"study-{m}.{ext}" for m in scored_models() for ext in ("png", "svg")]
-        check_outputs([out / STUDY_FILE, *figures])
-    result = run_study(
-        out,
-        families=args.families,
-        quick=args.quick,
-        fresh=args.fresh,
-        workers=args.workers,
-        context=ReferenceContext.from_args(args),
-    )
-    if args.json:
-        print(json.dumps(result, indent=2))
-    else:
-        print("\n".join(summary_lines(result)))
-    print(f"wrote {out / STUDY_FILE} and study-MODEL.png in {out}", file=sys.stderr)
-    return 1 if result["run"]["failed"] else 0

@@ -10,28 +10,26 @@ tracking numbers are reported on the *held-out* ones, before (the scene's parame
   is even. Every value of every axis appears in both halves (on ``tracking.toml``: 18 and 18).
 - **Objective**: the mean over the training points of ``(ln E_model − ln E_mitsuba)²``, energies
   being the mean luminances over the medium's pixels that the sweep records
-  (:func:`experiments.sweep.mean_luminance`); it is zero only for a model that tracks with no
-  bias.
+  (:func:`experiments.studies.sweep.worker.mean_luminance`); it is zero only for a model that tracks
+  with no bias.
 - **Fitted keys** (:data:`MODEL_PARAMETERS`, each indirect model's ranges as its record in
   :mod:`ivrom.models` declares them): ``indirect``: ``ivrom.w_indirect`` (0–16, log1p)
   and ``transfer.sigma_i_ratio`` (0–4), with ``ivrom.indirect_post = false``
   (docs/calibration.md's better form); ``kniss``: ``ivrom.kniss_cone_deg`` (0–89°) and
   ``ivrom.kniss_forward`` (0–1); ``oz``: ``ivrom.oz_a`` (0.01–1, log) and ``ivrom.oz_b``
   (0–0.99), ``N`` and ``c`` as the scene sets them.
-- **Optimiser**: bounded Powell on the unit square, as :mod:`experiments.calibrate` (``xtol``
-  1e-3, ``ftol`` 1e-4, at most ``--max-evals`` evaluations), from the scene's values; the fit is
-  rounded to 4 significant digits and scored again.
+- **Optimiser**: bounded Powell on the unit square, as :mod:`experiments.studies.calibrate`
+  (``xtol`` 1e-3, ``ftol`` 1e-4, at most ``--max-evals`` evaluations), from the scene's values; the
+  fit is rounded to 4 significant digits and scored again.
 
 References come from the cache the sweep filled (:func:`reference.reference_cached`: the medium
 mask needs the reference's ``multiple`` image); Mitsuba's energies are the sweep's records.
 Each model is also scored, before and after, on the semi-infinite slab's closed form
-(:func:`experiments.slab_law.slab_law`).
+(:func:`experiments.checks.slab_law.slab_law`).
 """
 
 from __future__ import annotations
 
-import json
-import sys
 import time
 import tomllib
 from dataclasses import dataclass
@@ -40,11 +38,12 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from experiments.calibrate import Parameter
-from experiments.compare import medium_mask
-from experiments.slab_law import slab_law
-from experiments.sweep import mean_luminance, point_scene
-from experiments.tracking import load_sweep_results
+from experiments.checks.slab_law import slab_law
+from experiments.comparison.compare import medium_mask
+from experiments.studies.calibrate import Parameter
+from experiments.studies.sweep.spec import point_scene
+from experiments.studies.sweep.worker import mean_luminance
+from experiments.studies.tracking import load_sweep_results
 from ivrom import prepare, render
 from ivrom.errors import InputError
 from ivrom.models import REGISTRY
@@ -55,7 +54,6 @@ if TYPE_CHECKING:
 
 __all__ = [
     "MODEL_PARAMETERS",
-    "add_heldout_command",
     "heldout",
     "summary_lines",
     "sweep_base_scene",
@@ -240,7 +238,7 @@ def heldout(
         ``train``, ``test`` and ``all``, each ``{"n", "log_slope", "log_r", "median", "min",
         "max"}``; ``slab_law`` holds ``before`` and ``after``, each the model's ratio to the
         semi-infinite slab's multiple-only closed form per albedo
-        (:func:`experiments.slab_law.slab_law`).
+        (:func:`experiments.checks.slab_law.slab_law`).
     """
     unknown = [m for m in models if m not in MODEL_PARAMETERS]
     if unknown:
@@ -290,47 +288,3 @@ def summary_lines(result: dict[str, Any]) -> list[str]:
             )
             lines.append(f"  slab law (model / closed form) {pairs}")
     return lines
-
-
-def add_heldout_command(sub) -> None:
-    """Register ``heldout`` on the ``ivrom`` parser."""
-    p = sub.add_parser(
-        "heldout",
-        help="fit each indirect model on half of a tracking sweep's conditions, score the rest",
-    )
-    p.add_argument("sweep", help="a finished sweep folder (e.g. results/tracking)")
-    p.add_argument("--models", default=",".join(MODEL_PARAMETERS), help="comma-separated models")
-    p.add_argument("--max-evals", type=int, default=60, help="evaluation cap per model (60)")
-    p.add_argument("--out", help="write the result as JSON here (atomically)")
-    p.add_argument("--cache-dir", help="the reference cache the sweep used")
-    p.add_argument(
-        "--engine",
-        choices=("numpy", "fused"),
-        help="render with this engine (default: the sweep's; the same images to float32 "
-        "rounding, and numpy needs no kernels compiled)",
-    )
-    p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
-    p.set_defaults(func=_cmd_heldout)
-
-
-def _cmd_heldout(args) -> int:
-    from ivrom.atomic import check_writable, write_text_atomic
-    from reference.context import ReferenceContext
-
-    if args.max_evals < 1:
-        raise InputError("--max-evals must be at least 1")
-    target = check_writable(args.out) if args.out else None
-    models = tuple(m.strip() for m in args.models.split(",") if m.strip())
-    context = ReferenceContext.from_args(args)
-    data = heldout(
-        args.sweep, models, max_evals=args.max_evals, context=context, engine=args.engine
-    )
-    if target is not None:
-        write_text_atomic(target, json.dumps(data, indent=1) + "\n")
-    if args.json:
-        print(json.dumps(data, indent=2))
-    else:
-        print("\n".join(summary_lines(data)))
-        if target is not None:
-            print(f"wrote {target}", file=sys.stderr)
-    return 0
