@@ -16,11 +16,13 @@ from experiments.performance.bench import (
     PEER_MODELS,
     PRESETS,
     SECTIONS,
+    TARGETS,
     _pareto,
     bench_schema,
     equal_error_time,
     run_bench,
     summary_lines,
+    targets,
     validate_bench_json,
 )
 from ivrom.cli import main
@@ -78,7 +80,19 @@ def test_tiny_bench_writes_valid_json_and_plots(tiny_bench):
     for name in ("transparent_voxels", "light_volume_reuse", "zero_w_indirect", "zero_w_direct"):
         assert on_disk["skipping"][name]["max_abs_diff_over_max"] == 0.0
     assert on_disk["reference_speed"]["cuda_ad_rgb"]["skipped"]
-    assert summary_lines(data)
+    fr = on_disk["frames"]
+    assert set(fr["frame_s"]) == set(PAPER_MODELS)
+    assert set(fr["levels"]) >= {"1-fused", "1-numpy", "2-numpy", "4-numpy"}
+    from ivrom.models import REGISTRY
+
+    assert set(fr["numpy_only_frame_s"]) == {n for n, m in REGISTRY.items() if not m.fused}
+    # The tiny preset measures every target its sections give but judges none.
+    entries = {t["key"]: t for t in on_disk["targets"]}
+    assert list(entries) == [t[0] for t in TARGETS]
+    for key in ("preprocess_s", "peak_rss_mb", "frame_small_ms", "refine2_over_refine1"):
+        assert entries[key]["value"] > 0 and entries[key]["met"] is None
+        assert "tiny" in entries[key]["why_not_judged"]
+    assert any(line.startswith("targets") for line in summary_lines(data))
 
 
 def test_validate_rejects_a_missing_key(tiny_bench):
@@ -173,6 +187,26 @@ def test_the_schema_names_the_benchmarked_models_and_holds_the_committed_bench()
     broken["paper_workload"]["frame_s"]["ivrom"]["median"] = "fast"
     with pytest.raises(ValueError, match=re.escape("paper_workload.frame_s.ivrom.median")):
         validate_bench_json(broken)
+
+
+def test_targets_are_met_missed_or_not_measured():
+    stats = {"min": 0.001, "median": 0.004, "max": 0.009}
+    data = {
+        "paper_workload": {"preprocess_s": 3.5, "peak_rss_mb": 1900.0},
+        "frames": {
+            "frame_s": {m: stats for m in PAPER_MODELS},
+            "levels": {"1-fused": {"frame_s": 0.01}, "2-numpy": {"frame_s": 0.2}},
+        },
+        "peers": {"vtk": {"skipped": "no display"}},
+    }
+    got = {t["key"]: t for t in targets(data, "full")}
+    assert got["preprocess_s"]["met"] is False and got["peak_rss_mb"]["met"] is True
+    assert got["frame_small_ms"]["value"] == pytest.approx(4.0) and got["frame_small_ms"]["met"]
+    assert got["refine2_over_refine1"]["value"] == pytest.approx(20.0)
+    assert got["refine2_over_refine1"]["met"] is False
+    for key in ("blinn_phong_over_vtk", "ivrom_over_vtk"):
+        assert got[key]["value"] is None and got[key]["met"] is None
+        assert "peers" in got[key]["why_not_measured"]
 
 
 def test_equal_error_time_interpolates_and_extrapolates():

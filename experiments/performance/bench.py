@@ -108,6 +108,11 @@ class BenchConfig:
     speed_shape: tuple[int, int, int]
     speed_px: int
     speed_spp: dict
+    frames_shape: tuple[int, int, int]
+    frames_px: int
+    frames_views: int
+    levels_shape: tuple[int, int, int]
+    levels_px: int
     repeats: int
 
 
@@ -126,7 +131,7 @@ _SETTINGS_FULL = (
 )
 
 #: The bench's sections, in the order they run (``ivrom bench --sections``).
-SECTIONS = ("paper", "tve", "skipping", "scaling", "speed", "peers", "candidates")
+SECTIONS = ("paper", "frames", "tve", "skipping", "scaling", "speed", "peers", "candidates")
 
 PRESETS: dict[str, BenchConfig] = {
     "full": BenchConfig(
@@ -153,6 +158,11 @@ PRESETS: dict[str, BenchConfig] = {
         speed_shape=(64, 64, 64),
         speed_px=128,
         speed_spp={"llvm_ad_rgb": 64, "scalar_rgb": 4},
+        frames_shape=(94, 128, 128),
+        frames_px=128,
+        frames_views=12,
+        levels_shape=(64, 64, 64),
+        levels_px=128,
         repeats=3,
     ),
     "quick": BenchConfig(
@@ -179,6 +189,11 @@ PRESETS: dict[str, BenchConfig] = {
         speed_shape=(32, 32, 32),
         speed_px=32,
         speed_spp={"llvm_ad_rgb": 16, "scalar_rgb": 2},
+        frames_shape=(47, 64, 64),
+        frames_px=64,
+        frames_views=6,
+        levels_shape=(32, 32, 32),
+        levels_px=64,
         repeats=2,
     ),
     "tiny": BenchConfig(
@@ -205,6 +220,11 @@ PRESETS: dict[str, BenchConfig] = {
         speed_shape=(8, 8, 8),
         speed_px=8,
         speed_spp={"llvm_ad_rgb": 4},
+        frames_shape=(12, 16, 16),
+        frames_px=16,
+        frames_views=2,
+        levels_shape=(8, 8, 8),
+        levels_px=8,
         repeats=1,
     ),
 }
@@ -496,6 +516,137 @@ def paper_workload(cfg: BenchConfig) -> dict[str, Any]:
         "ratio_ivrom_over_blinn_phong": 1.5,
         "peak_rss_mb": 2048.0,
     }
+    return out
+
+
+# -- frames: the small frame and what refinement costs ---------------------------------------
+def _frames_child(params: dict[str, Any]) -> dict[str, Any]:
+    """The small workload's frames (the paper models, every view, repeated; the preparation done
+    first) and the refinement levels' cost (:func:`_level_costs`), in this process."""
+    shape, px = params["shape"], params["px"]
+    _warm_up("float16")
+    base = _phantom(shape, px, "camera.alpha_deg=-90")
+    scenes = [base.with_overrides([f"camera.beta_deg={b}"]) for b in paper_views(params["views"])]
+    prepared = prepare(base)
+    for scene in scenes:
+        for model in PAPER_MODELS:
+            prepare_view(scene, model, prepared=prepared)
+    frames: dict[str, list[float]] = {m: [] for m in PAPER_MODELS}
+    cpu: dict[str, list[float]] = {m: [] for m in PAPER_MODELS}
+    for _ in range(params["repeats"]):
+        for scene in scenes:
+            for model in PAPER_MODELS:
+                c0 = time.process_time()
+                frames[model].append(render(scene, model, prepared=prepared).render_s)
+                cpu[model].append(time.process_time() - c0)
+    return {
+        "shape_zyx": list(shape),
+        "image": [px, px],
+        "views": len(scenes),
+        "repeats": params["repeats"],
+        "frame_s": {m: _stats(ts) for m, ts in frames.items()},
+        "frame_cpu_s": {m: _stats(ts) for m, ts in cpu.items()},
+        "numpy_only_frame_s": _numpy_only_frames(scenes, prepared),
+        "levels": _level_costs(params),
+    }
+
+
+def _numpy_only_frames(scenes: list[Scene], prepared) -> dict[str, Any]:
+    """The models the fused engine does not render (``Model.fused`` False), each on the NumPy
+    engine over the same views, its light pass or field prepared first: what carrying one into
+    the fused kernels could buy, against the fused models' frames beside them."""
+    from ivrom.models import REGISTRY
+
+    out = {}
+    for name, model in REGISTRY.items():
+        if model.fused:
+            continue
+        for scene in scenes:
+            prepare_view(scene, name, prepared=prepared)
+        out[name] = _stats([render(s, name, prepared=prepared).render_s for s in scenes])
+    return out
+
+
+def _level_costs(params: dict[str, Any]) -> dict[str, Any]:
+    """``ivrom converge``'s phantom, the ``ivrom`` row at refinement levels 1, 2 and 4: per level
+    the seconds of its first render, preparation included (what ``converge`` spends on it), and
+    the median frame of ``repeats`` more, the preparation kept; level 1 on both engines (the
+    refined levels render on the NumPy engine, which prepares and keeps their volume itself)."""
+    shape, px = params["levels_shape"], params["levels_px"]
+    scene = _phantom(shape, px)
+    out: dict[str, Any] = {"shape_zyx": list(shape), "image": [px, px], "model": "ivrom"}
+    for m, engine in ((1, "fused"), (1, "numpy"), (2, "numpy"), (4, "numpy")):
+        s = scene.with_overrides([f"ivrom.refine={m}", f"ivrom.engine='{engine}'"])
+        t0 = time.perf_counter()
+        prepared = prepare(s) if m == 1 else None
+        render(s, "ivrom", prepared=prepared)
+        total = time.perf_counter() - t0
+        frame = [render(s, "ivrom", prepared=prepared).render_s for _ in range(params["repeats"])]
+        out[f"{m}-{engine}"] = {"total_s": total, "frame_s": statistics.median(frame)}
+    return out
+
+
+def frames(cfg: BenchConfig) -> dict[str, Any]:
+    """Section ``frames`` (in a child process)."""
+    params = {
+        "shape": list(cfg.frames_shape),
+        "px": cfg.frames_px,
+        "views": cfg.frames_views,
+        "repeats": cfg.repeats,
+        "levels_shape": list(cfg.levels_shape),
+        "levels_px": cfg.levels_px,
+    }
+    return _run_child("frames", params)
+
+
+# -- targets: the fast engine's, met or missed ------------------------------------------------
+#: The fast engine's targets (docs/performance.md, "The fast engine's targets"), for the full
+#: preset on the machine they were set on: key, what is measured, the bound, and the section
+#: that measures it. Every value must stay at or below its bound.
+TARGETS = (
+    ("blinn_phong_over_vtk", "blinn-phong frame / VTK's shaded fixed-point frame", 1.0, "peers"),
+    ("ivrom_over_vtk", "ivrom frame / VTK's shaded fixed-point frame", 3.3, "peers"),
+    ("preprocess_s", "preprocessing, paper workload (s)", 3.0, "paper"),
+    ("peak_rss_mb", "peak RSS, paper workload (MB)", 2048.0, "paper"),
+    ("frame_small_ms", "small-workload frame, slowest paper model (ms)", 5.0, "frames"),
+    ("refine2_over_refine1", "ivrom frame at refine 2 / at refine 1", 10.0, "frames"),
+)
+
+
+def _target_values(data: dict[str, Any]) -> dict[str, float | None]:
+    """Each target's measured value (medians), None where its section did not run."""
+    out: dict[str, float | None] = dict.fromkeys(t[0] for t in TARGETS)
+    vtk = (data.get("peers") or {}).get("vtk") or {}
+    ratios = vtk.get("ratio_ivrom_over_peer") or {}
+    out["blinn_phong_over_vtk"] = ratios.get("blinn-phong")
+    out["ivrom_over_vtk"] = ratios.get("ivrom")
+    pw = data.get("paper_workload")
+    if pw:
+        out["preprocess_s"] = pw["preprocess_s"]
+        out["peak_rss_mb"] = pw["peak_rss_mb"]
+    fr = data.get("frames")
+    if fr:
+        out["frame_small_ms"] = 1000.0 * max(s["median"] for s in fr["frame_s"].values())
+        levels = fr["levels"]
+        out["refine2_over_refine1"] = levels["2-numpy"]["frame_s"] / levels["1-fused"]["frame_s"]
+    return out
+
+
+def targets(data: dict[str, Any], preset: str) -> list[dict[str, Any]]:
+    """:data:`TARGETS`, each with its value and ``met`` (None where not measured: its section
+    did not run, its peer was skipped, or the preset is not ``full``, the sizes they are set
+    for)."""
+    values = _target_values(data)
+    out = []
+    for key, title, bound, section in TARGETS:
+        value = values[key]
+        met = None if value is None or preset != "full" else bool(value <= bound)
+        entry = {"key": key, "title": title, "target": bound, "value": value, "met": met}
+        if value is None:
+            entry["why_not_measured"] = f"section {section!r} not run (or its peer skipped)"
+        elif preset != "full":
+            entry["why_not_judged"] = f"the {preset} preset's sizes are not the target's"
+        out.append(entry)
     return out
 
 
@@ -1300,6 +1451,7 @@ def run_bench(
     }
     steps = [
         ("paper", "paper_workload", lambda: paper_workload(cfg)),
+        ("frames", "frames", lambda: frames(cfg)),
         ("tve", "time_vs_error_full", lambda: time_vs_error(cfg, context)),
         ("skipping", "skipping", lambda: skipping(cfg, context)),
         ("scaling", "scaling", lambda: scaling(cfg)),
@@ -1323,6 +1475,7 @@ def run_bench(
         data["time_vs_error"] = tve.pop("points")
         data["equal_error_ratio"] = tve.pop("equal_error_ratio")
         data["time_vs_error_info"] = tve
+    data["targets"] = targets(data, cfg.name)
     data["seconds"] = time.perf_counter() - t_all
     if set(sections) >= {"paper", "tve", "skipping", "scaling"}:
         validate_bench_json(data)
@@ -1374,6 +1527,39 @@ def summary_lines(data: dict[str, Any]) -> list[str]:
             f"{name} / fused {cand['ratio_median']:.2f}, images within "
             f"{cand['max_abs_diff_rel']:.1e} of the peak"
         )
+    lines.extend(_frames_lines(data.get("frames")))
+    lines.extend(_target_lines(data.get("targets") or []))
+    return lines
+
+
+def _frames_lines(fr: dict[str, Any] | None) -> list[str]:
+    """The summary's small-workload frames and refinement levels."""
+    if not fr:
+        return []
+    shape = "×".join(str(n) for n in fr["shape_zyx"][::-1])
+    cells = [f"{m} {1000 * s['median']:.1f}" for m, s in fr["frame_s"].items()]
+    cells += [f"{m} {1000 * s['median']:.1f}" for m, s in fr["numpy_only_frame_s"].items()]
+    lv = fr["levels"]
+    levels = ", ".join(
+        f"{k} {1000 * lv[k]['frame_s']:.1f} ms ({lv[k]['total_s']:.2f} s first)"
+        for k in ("1-fused", "1-numpy", "2-numpy", "4-numpy")
+    )
+    return [
+        f"frames {shape} at {fr['image'][0]}², median ms: " + ", ".join(cells),
+        f"refinement, ivrom on {'×'.join(str(n) for n in lv['shape_zyx'][::-1])}: {levels}",
+    ]
+
+
+def _target_lines(entries: list[dict[str, Any]]) -> list[str]:
+    """The summary's targets: each value against its bound, met, missed or not measured."""
+    lines = ["targets (the full preset on the machine they were set on):"] if entries else []
+    for t in entries:
+        if t["value"] is None:
+            verdict = "not measured"
+        else:
+            verdict = {True: "met", False: "missed", None: "not judged"}[t["met"]]
+        value = "–" if t["value"] is None else f"{t['value']:.3g}"
+        lines.append(f"  {t['title']:52s} {value:>8s} ≤ {t['target']:g}  {verdict}")
     return lines
 
 
@@ -1406,6 +1592,7 @@ def _child_main(kind: str, params_json: str) -> int:
 
     children = {
         "paper": _paper_child,
+        "frames": _frames_child,
         "speed": _speed_child,
         "engines": _engines_child,
         "peers": _peers_child,
