@@ -100,6 +100,11 @@ def test_validate_rejects_a_missing_key(tiny_bench):
     broken = {k: v for k, v in data.items() if k != "scaling"}
     with pytest.raises(ValueError, match="scaling"):
         validate_bench_json(broken)
+    # A run of some sections needs only theirs, and still holds what it wrote to the schema.
+    validate_bench_json(broken, tuple(s for s in SECTIONS if s != "scaling"))
+    bad = {**broken, "frames": {**broken["frames"], "levels": {}}}
+    with pytest.raises(ValueError, match=re.escape("frames.levels")):
+        validate_bench_json(bad, tuple(s for s in SECTIONS if s != "scaling"))
 
 
 def test_tiny_bench_times_its_peers_or_says_why_not(tiny_bench):

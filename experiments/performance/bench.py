@@ -1416,12 +1416,24 @@ def bench_schema() -> dict[str, Any]:
     return json.loads(text)
 
 
-def validate_bench_json(data: dict[str, Any]) -> None:
+#: The top-level keys each section writes that the schema requires.
+_SECTION_KEYS = {
+    "paper": ("paper_workload",),
+    "tve": ("time_vs_error", "equal_error_ratio"),
+    "skipping": ("skipping",),
+    "scaling": ("scaling",),
+}
+
+
+def validate_bench_json(data: dict[str, Any], sections: tuple[str, ...] = SECTIONS) -> None:
     """Raise ``ValueError`` naming the first place where ``data`` breaks ``bench.json``'s schema
-    (:func:`bench_schema`)."""
+    (:func:`bench_schema`); a run of some ``sections`` only need not hold the others' keys."""
     import jsonschema
 
-    validator = jsonschema.Draft202012Validator(bench_schema())
+    schema = bench_schema()
+    skipped = {k for sec, keys in _SECTION_KEYS.items() if sec not in sections for k in keys}
+    schema["required"] = [k for k in schema["required"] if k not in skipped]
+    validator = jsonschema.Draft202012Validator(schema)
     error = jsonschema.exceptions.best_match(validator.iter_errors(data))
     if error is not None:
         where = ".".join(str(p) for p in error.absolute_path) or "top level"
@@ -1477,8 +1489,8 @@ def run_bench(
         data["time_vs_error_info"] = tve
     data["targets"] = targets(data, cfg.name)
     data["seconds"] = time.perf_counter() - t_all
+    validate_bench_json(data, tuple(sections))
     if set(sections) >= {"paper", "tve", "skipping", "scaling"}:
-        validate_bench_json(data)
         data["plots"] = plot_bench(data, out)
     write_text_atomic(out / "bench.json", json.dumps(data, indent=2) + "\n")
     return data

@@ -60,7 +60,12 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         print(json.dumps(data, indent=2))
     else:
         print("\n".join(summary_lines(data)))
-        print(f"wrote {out}/bench.json and PNG plots", file=sys.stderr)
+        figures = (
+            "and its figures"
+            if data.get("plots")
+            else "(the figures need the sections paper, tve, skipping and scaling)"
+        )
+        print(f"wrote {out}/bench.json {figures}", file=sys.stderr)
     return 0
 
 
