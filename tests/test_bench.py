@@ -188,6 +188,9 @@ def test_the_schema_names_the_benchmarked_models_and_holds_the_committed_bench()
     assert set(defs["paper_workload"]["properties"]["frame_s"]["required"]) == set(PAPER_MODELS)
     assert set(defs["peer"]["else"]["properties"]["ivrom_frame_s"]["required"]) == set(PEER_MODELS)
     validate_bench_json(json.loads((ROOT / "docs" / "bench" / "bench.json").read_text()))
+    targets_run = json.loads((ROOT / "docs" / "bench" / "targets.json").read_text())
+    validate_bench_json(targets_run, ("paper", "frames", "tve", "peers"))
+    assert [t["key"] for t in targets_run["targets"]] == [t[0] for t in TARGETS]
     broken = json.loads((ROOT / "docs" / "bench" / "bench.json").read_text())
     broken["paper_workload"]["frame_s"]["ivrom"]["median"] = "fast"
     with pytest.raises(ValueError, match=re.escape("paper_workload.frame_s.ivrom.median")):
