@@ -153,6 +153,15 @@ def test_product_zip_ids_and_quick(tmp_path):
     }
 
 
+def test_an_axis_names_a_model_setting_either_way(tmp_path):
+    flat = load_sweep(sweep_file(tmp_path, '"ivrom.kniss_cone_deg" = [10, 20]', name="f"))
+    table = load_sweep(sweep_file(tmp_path, '"ivrom.kniss.cone_deg" = [10, 20]', name="t"))
+    assert [a.key for a in table.axes] == ["ivrom.kniss_cone_deg"]
+    assert table.axes[0].name == "ivrom.kniss.cone_deg"
+    assert [p.params for p in table.points()] == [p.params for p in flat.points()]
+    assert [p.id for p in table.points()] == [p.id for p in flat.points()]
+
+
 @pytest.mark.parametrize(
     ("text", "message"),
     [
@@ -174,6 +183,10 @@ def test_product_zip_ids_and_quick(tmp_path):
             "values must be 2 numbers",
         ),
         ('base = "phantom"\nset = ["camera.width=-1"]', "camera.width must be in"),
+        (
+            'base = "phantom"\n[axes]\n"ivrom.kniss.cone" = [1]',
+            "axis 'ivrom.kniss.cone': unknown key ivrom.kniss.cone (did you mean cone_deg?)",
+        ),
         ("base = [", "malformed TOML"),
     ],
 )

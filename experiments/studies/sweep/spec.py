@@ -209,6 +209,20 @@ def _scene_keys() -> dict[str, set[str]]:
     }
 
 
+def _flat_key(key: str, where: str) -> str:
+    """``key`` as ``TABLE.KEY``: a model's setting named as in its table
+    (``ivrom.kniss.cone_deg``) becomes its flat key (``ivrom.kniss_cone_deg``), as ``--set``
+    reads it."""
+    if key.count(".") != 2:
+        return key
+    from ivrom.scene import parse_override
+
+    try:
+        return ".".join(parse_override(f"{key}=0")[0])
+    except InputError as e:
+        raise InputError(f"{where}: axis {key!r}: {str(e).split(': ', 1)[-1]}") from None
+
+
 def _check_key(key: str, where: str) -> tuple[str, str]:
     parts = key.split(".")
     known = _scene_keys()
@@ -250,7 +264,8 @@ def _parse_axes(raw: Any, labels: Any, where: str) -> tuple[Axis, ...]:
             raise InputError(
                 f'{where}: axis {key!r} is a table; quote dotted keys: "{key}.KEY" = [...]'
             )
-        _check_key(key, where)
+        flat = _flat_key(key, where)
+        _check_key(flat, where)
         if not isinstance(values, list) or not values:
             raise InputError(f"{where}: axis {key!r} must be a non-empty list of values")
         _json_ready(values, f"{where}: axis {key!r}")
@@ -274,7 +289,7 @@ def _parse_axes(raw: Any, labels: Any, where: str) -> tuple[Axis, ...]:
             numbers = [float(x) for x in numbers]
         else:
             numbers = [float(v) if _is_number(v) else None for v in values]
-        axes.append(Axis(key, tuple(values), name, tuple(numbers)))
+        axes.append(Axis(flat, tuple(values), name, tuple(numbers)))
     return tuple(axes)
 
 
