@@ -377,6 +377,16 @@ def volume_extents(path: Path, raw_bytes: int | None = None) -> list[tuple[Path,
     return [(path, _check_size(path, where, limit))]
 
 
+def raw_bytes(dtype: str, shape) -> int | None:
+    """The size in bytes of a ``.raw`` volume of ``shape`` voxels of ``dtype``; ``None`` where
+    the dtype is missing or unusable (:func:`read_raw` says why)."""
+    try:
+        itemsize = np.dtype(dtype).itemsize if dtype else 0
+    except (TypeError, ValueError):
+        return None
+    return math.prod(int(n) for n in shape) * itemsize if itemsize else None
+
+
 def read_raw(path: Path, dtype: str, shape: tuple[int, int, int]) -> tuple[np.ndarray, Spacing]:
     """Headerless voxels in C order ``[z, y, x]``, memory-mapped read-only."""
     where = f"volume file {path}"
@@ -389,7 +399,7 @@ def read_raw(path: Path, dtype: str, shape: tuple[int, int, int]) -> tuple[np.nd
     _complex(dt.kind, where)
     if dt.kind not in "biuf" or dt.itemsize == 0:
         raise InputError(f"{where}: volume.dtype must be numeric, got {dtype!r}")
-    expected = int(np.prod(shape)) * dt.itemsize
+    expected = raw_bytes(dtype, shape)
     size = path.stat().st_size
     if size != expected:
         raise InputError(

@@ -21,6 +21,7 @@ import tomli_w
 
 from ivrom.errors import InputError
 from ivrom.fingerprint import volume_digest
+from ivrom.formats import raw_bytes
 from ivrom.frames import LENGTH_RANGE as _LENGTH_RANGE
 from ivrom.frames import (
     VolumeGeometry,
@@ -295,11 +296,7 @@ class Scene:
         path = self.volume_path()
         if path is None or path.suffix.lower() != ".raw":
             return None
-        try:
-            itemsize = np.dtype(self.volume.dtype).itemsize if self.volume.dtype else 0
-        except TypeError:
-            return None
-        return math.prod(int(n) for n in self.volume.shape) * itemsize if itemsize else None
+        return raw_bytes(self.volume.dtype, self.volume.shape)
 
     def volume_path(self) -> Path | None:
         """The volume file, or ``None`` for a built-in generator."""

@@ -15,7 +15,7 @@ import numpy as np
 from ivrom.budget import check_read
 from ivrom.errors import InputError
 from ivrom.fingerprint import volume_stamp
-from ivrom.formats import check_regular_file, npy_header, npz_member
+from ivrom.formats import check_regular_file, npy_header, npz_member, raw_bytes
 from ivrom.frames import check_spacing
 
 __all__ = [
@@ -360,23 +360,12 @@ def _cached(
     return v, spacing
 
 
-def _raw_bytes(scene) -> int | None:
-    """A ``.raw`` volume's expected size, ``volume.shape`` × ``volume.dtype``'s bytes (``None``
-    where the dtype is unusable: the reader says why)."""
-    if not scene.volume.dtype:
-        return None
-    try:
-        return int(np.prod(scene.volume.shape)) * np.dtype(scene.volume.dtype).itemsize
-    except (TypeError, ValueError):
-        return None
-
-
 def _loaded(scene) -> tuple[np.ndarray, tuple[float, float, float] | None]:
     path = scene.volume_path()
     if path is None:
         return _cached(scene.volume.source, tuple(scene.volume.shape), ())
     raw = path.suffix.lower() == ".raw"
-    stamp = volume_stamp(path, _raw_bytes(scene) if raw else None)
+    stamp = volume_stamp(path, raw_bytes(scene.volume.dtype, scene.volume.shape) if raw else None)
     shape = tuple(scene.volume.shape) if raw else (0, 0, 0)
     return _cached(str(path), shape, stamp, (scene.volume.dtype or "") if raw else "")
 
