@@ -224,7 +224,9 @@ class FusedEngine:
         )
 
     def light_field(self, prepared: Prepared, scene: Scene, model: Model, d_v) -> np.ndarray:
-        raise ValueError(f"the fused engine does not render the {model.name} model")
+        # The field is the model's own pass (NumPy, once per light and settings); the fused
+        # loops composite it (``ViewArgs.field``).
+        return model.light_field(prepared, scene, d_v)
 
     def composite(
         self,

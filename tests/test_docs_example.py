@@ -49,11 +49,15 @@ def test_the_design_pages_model_example_is_the_whole_diff(tmp_path):
         "scene = load_scene('spheres', ['camera.width=12', 'camera.height=12',\n"
         "                   'ivrom.engine=\"numpy\"', 'ivrom.ambient_level=0.5'])\n"
         "r = render(scene, 'ambient')\n"
+        # A light field needs nothing of the fused engine: it composites the same image.
+        "f = render(scene.with_overrides(['ivrom.engine=\"fused\"']), 'ambient')\n"
+        "same = bool(np.abs(f.image - r.image).max() <= 2e-6 * r.image.max())\n"
         "try:\n"
         "    load_scene('spheres', ['ivrom.ambient_level=2'])\n"
         "except InputError as e:\n"
         "    message = str(e)\n"
-        "print(MODELS[-1], 'ambient' in INDIRECT_MODELS, r.image.max() > 0, not r.direct.any())\n"
+        "print(MODELS[-1], 'ambient' in INDIRECT_MODELS, r.image.max() > 0, not r.direct.any(),\n"
+        "      same)\n"
         "print(message)\n"
         # The comparison gains its row, and the schema file (which names no rows) still holds.
         "from experiments.comparison.compare import ALL_ROW_NAMES\n"
@@ -73,7 +77,7 @@ def test_the_design_pages_model_example_is_the_whole_diff(tmp_path):
         check=True,
     )
     assert out.stdout.splitlines() == [
-        "ambient True True True",
+        "ambient True True True True",
         "scene: ivrom.ambient_level must be in [0, 1]",
         "ambient True True",
     ], out.stdout

@@ -19,6 +19,7 @@ from ivrom import load_scene, prepare, render
 from ivrom.classification import transfer_table
 from ivrom.fused import axis_volume, gradient_peak
 from ivrom.fused.fastmath import exp, expm1, f16_bits
+from ivrom.models import REGISTRY
 from ivrom.render import FastPaths
 from ivrom.scene import Transfer
 
@@ -67,6 +68,38 @@ def _pair(overrides, model, shape=(40, 44, 48)):
         )
         out[engine] = render(scene, model)
     return out["numpy"], out["fused"]
+
+
+#: The light-field models the fused engine renders (their field is the model's own pass; the
+#: fused loops composite ``albedo · J`` weighted by the slab's opacity).
+FIELD_MODELS = tuple(n for n, m in REGISTRY.items() if m.light_field is not None and m.fused)
+FIELD_CASES = {
+    "on the slices": [],
+    "between slices (sample_spacing 0.7)": ["ivrom.sample_spacing=0.7"],
+    "light from behind, oblique view": [
+        "light.direction=[0.3, 0.2, 1.0]",
+        "camera.direction=[0.5, 0.2, -0.8]",
+    ],
+}
+
+
+@pytest.mark.parametrize("normals", ["exact", "quantized"])
+@pytest.mark.parametrize("case", list(FIELD_CASES))
+@pytest.mark.parametrize("model", FIELD_MODELS)
+def test_engines_agree_on_a_light_field(model, case, normals):
+    # Exact normals: the fused loops classify from the scalar values; quantized: they decode the
+    # classified volume's seen voxels (no shading here, so the normals' codes do not enter).
+    a, b = _pair([*FIELD_CASES[case], f"ivrom.normals={normals}"], model, shape=(24, 28, 32))
+    assert a.light_mode == b.light_mode == "volume"
+    peak = float(np.abs(a.image).max())
+    assert peak > 0 and float(np.abs(b.indirect).max()) > 0
+    np.testing.assert_allclose(b.image, a.image, rtol=0, atol=RTOL * peak)
+
+
+def test_every_light_field_model_is_fused():
+    # A light field needs no kernel code of its own: the fused loops composite any of them.
+    assert FIELD_MODELS == tuple(n for n, m in REGISTRY.items() if m.light_field is not None)
+    assert len(FIELD_MODELS) >= 3
 
 
 @pytest.mark.parametrize("case", list(CASES))

@@ -31,12 +31,11 @@ from numba import njit, prange
 from tqdm import tqdm
 
 from ivrom.classification import TransferTable
-from ivrom.compositing import SlabModel, ViewTerms
+from ivrom.compositing import LIGHT_FIELD_EMISSION, SlabModel, ViewTerms
 from ivrom.fused.classified import GRADIENT_LEVELS, NO_SEEN, ClassifiedVolume, seen_args
 from ivrom.fused.fastmath import LOCK, TINY, exp, f32, f32_signed, set_threads
 from ivrom.fused.light import (
     DUMMY2,
-    DUMMY3,
     LightBuffers,
     LightSlab,
     att_tile,
@@ -56,7 +55,7 @@ from ivrom.fused.terms import (
     slab_emission_paper_at,
 )
 from ivrom.fused.transfer import table_args, transfer_at
-from ivrom.fused.volume import AxisVolume, load_rows
+from ivrom.fused.volume import AxisVolume, load_rows, vrow
 from ivrom.shearwarp import ImagePlane, brackets, slab_walk
 
 __all__ = ["GRADIENT_SCALE", "SlabArgs", "composite_fused", "slab_args_at", "slab_table"]
@@ -81,7 +80,7 @@ _LIGHT_NONE, _LIGHT_BUFFER, _LIGHT_VOLUME = 0, 1, 2
 #: over the view's through a slab; ``ratio`` = σ_i / σ_t; ``et`` the early-termination threshold.
 ViewArgs = namedtuple(
     "ViewArgs",
-    "direct shaded has_ind light shadow use_rows behind swap nj ni neg_ds rho ratio et",
+    "direct shaded has_ind light shadow use_rows behind swap nj ni neg_ds rho ratio et field",
 )
 
 #: One slab: layout slices ``a0``, ``a1`` and the weight ``w`` of ``a1``; its pixels rows
@@ -98,8 +97,9 @@ SlabArgs = namedtuple(
 #: The light a slab receives. Interleaved buffer: its optical depth ``T`` and eq. (20)'s factor
 #: ``F``, pixel ``(b, a)`` reading ``T`` at ``(b + ly, a + lx) + (lfy, lfx)`` and ``F`` from its
 #: region's origin ``(f_b0, f_a0)``. Light volume: the padded depth ``LD`` read at the slab's
-#: faces, the padded indirect factor ``LI`` with the colours.
-LightArgs = namedtuple("LightArgs", "T F ly lx f_b0 f_a0 lfy lfx LD LI")
+#: faces, the padded indirect factor ``LI`` with the colours. A light field (``ViewArgs.field``):
+#: its padded RGB ``LJ`` (nk, 3, nj + 2, ni + 2), read at the voxels.
+LightArgs = namedtuple("LightArgs", "T F ly lx f_b0 f_a0 lfy lfx LD LI LJ")
 
 #: The slabs one compiled call composites: :func:`slab_table`'s tables ``SI`` (Q, 27) and
 #: ``SF`` (Q, 13), and ``order`` the rows to composite, in compositing order (with a progress
@@ -325,6 +325,67 @@ def _decode_tile(S, seen, sht, sl, X, TA, V, j_base, nrows, c_lo, ncols):
 
 
 @njit(cache=True, inline="always", error_model="numpy")
+def _field_colour(S, r, q, X, bends, val, LJ, a, jc, i, blend):
+    """Voxel ``(a, jc, i)`` of value ``val``: ``albedo · J`` into scratch channels 4–6 at
+    ``(r, q)``, written (``blend`` 0) or added with weight ``blend``."""
+    _sg, ar, ag, ab = transfer_at(val, X, bends)
+    for c, alb in ((0, ar), (1, ag), (2, ab)):
+        x = alb * f32(LJ[a, c, jc + 1, i + 1])
+        if blend == 0:
+            S[4 + c, r, q] = x
+        else:
+            S[4 + c, r, q] += x * blend
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _field_colours(S, src, LJ, sl, X, V, j_base, nrows, c_lo, ncols):
+    """A light field's indirect colour ``albedo · J`` (Kniss et al. 2003's form, the NumPy
+    engine's :data:`~ivrom.compositing.LIGHT_FIELD_EMISSION`) at the tile's voxels in scratch
+    channels 4–6, blended between the slab's slices as the other colours are; from the
+    classified volume's seen voxels (0 elsewhere: their samples are transparent) or from the
+    scalar volume."""
+    va, swap, seen, classified = src
+    nj, ni = V.nj, V.ni
+    wk = np.float32(sl.w)
+    u = np.float32(1.0) - wk
+    bends = X.tab[4] != 0
+    c_hi = c_lo + ncols
+    for r in range(nrows):
+        jc = min(max(j_base + r, 0), nj - 1)
+        for c in range(4, 7):
+            S[c, r, :ncols] = np.float32(0.0)
+        for which in range(2 if wk > 0 else 1):
+            a = sl.a0 if which == 0 else sl.a1
+            blend = np.float32(0.0) if which == 0 else wk
+            if which == 1:
+                for c in range(4, 7):
+                    row = S[c, r, :ncols]
+                    for q in range(ncols):
+                        row[q] *= u
+            if classified:
+                s = a * nj + jc
+                at = seen.line_start[s]
+                for ri in range(seen.run_start[s], seen.run_start[s + 1]):
+                    i0, i1 = seen.runs[ri, 0], seen.runs[ri, 1]
+                    for i in range(max(i0, c_lo), min(i1, c_hi)):
+                        val = seen.values[at + i - i0]
+                        _field_colour(S, r, i - c_lo, X, bends, val, LJ, a, jc, i, blend)
+                    at += i1 - i0
+            else:
+                row_v = vrow(va, swap, a, jc)
+                for q in range(ncols):
+                    i = min(max(c_lo + q, 0), ni - 1)
+                    _field_colour(S, r, q, X, bends, row_v[i], LJ, a, jc, i, blend)
+        # Pad columns take the edge voxel's colours, as the other colours do.
+        if c_lo < 0:
+            for c in range(4, 7):
+                S[c, r, 0] = S[c, r, 1]
+        if c_hi - 1 >= ni:
+            for c in range(4, 7):
+                S[c, r, ncols - 1] = S[c, r, ncols - 2]
+
+
+@njit(cache=True, inline="always", error_model="numpy")
 def _light_volume_channel(S, L, sl, V, j_base, nrows, c_lo, ncols):
     """The light volume's indirect factor at the tile's voxels, in scratch channel 8."""
     ni = V.ni
@@ -444,8 +505,14 @@ def _direct_weight(R, sl, V, L, b, p_lo, n):
 
 @njit(cache=True, inline="always", error_model="numpy")
 def _indirect_weight(R, S, sl, V, L, b, p_lo, rr, q0, n):
-    """``α_now^I I_post^I I_a^I`` per unit colour on the row (R[9]): Li et al. 2008, eq. (20)."""
+    """``α_now^I I_post^I I_a^I`` per unit colour on the row (R[9]): Li et al. 2008, eq. (20);
+    a light field's colour is weighted by the slab's opacity ``α_v`` alone."""
     nt, wgt = R[5], R[9]
+    if V.field:
+        alpha = R[7]
+        for m in range(n):
+            wgt[m] = alpha[m]
+        return
     if V.light == _LIGHT_BUFFER:
         ly = b + L.ly - L.f_b0
         lx = p_lo + L.lx - L.f_a0
@@ -472,7 +539,7 @@ def _composite_span(out, S, R, sl, V, L, b, rr, c_lo, p_lo, p_hi):
                 continue
             _direct_weight(R, sl, V, L, b, p_lo, n)
         else:
-            if not V.has_ind:
+            if not (V.has_ind or V.field):
                 continue
             _indirect_weight(R, S, sl, V, L, b, p_lo, rr, q0, n)
         if not V.behind:
@@ -602,7 +669,9 @@ def _composite_tile(out, src, sht, row_cols, sl, X, TA, V, L, W, b_lo, b_hi):
         _decode_tile(S, seen, sht, sl, X, TA, V, j_base, nrows, c_lo, ncols)
     else:
         _classify_tile(S, R, va, sl, X, TA, V, j_base, nrows, c_lo, ncols)
-    if V.light == _LIGHT_VOLUME:
+    if V.field:
+        _field_colours(S, src, L.LJ, sl, X, V, j_base, nrows, c_lo, ncols)
+    elif V.light == _LIGHT_VOLUME:
         _light_volume_channel(S, L, sl, V, j_base, nrows, c_lo, ncols)
     for b in range(b_lo, b_hi):
         _composite_row(out, W, row_cols, sl, V, L, b, b - b_lo, c_lo)
@@ -642,11 +711,11 @@ def _frame_interleaved(out, va, seen, classified, sht, row_cols, slabs, X, TA, V
     """Composite :data:`Slabs` ``slabs`` into ``out`` lit by the interleaved light buffer (eqs.
     16–20), slab after slab: the slab's attenuation on the light plane (:func:`att_tile`), eq.
     (20)'s factor (:func:`factor_row`), its tiles, then the buffers' update (:func:`end_row`),
-    each a parallel pass. ``LB = (T, I_cur, att_T, att_I, F, neg_ds, ratio, post, LD, LI)``: the
+    each a parallel pass. ``LB = (T, I_cur, att_T, att_I, F, neg_ds, ratio, post, LD, LI, LJ)``: the
     buffers and whole-plane scratch (:meth:`LightBuffers.planes`); the others as
     :func:`_frame_tiles`'."""
     SI, SF, order = slabs
-    T, I_cur, att_T, att_I, F, neg_ds, ratio, post, LD, LI = LB
+    T, I_cur, att_T, att_I, F, neg_ds, ratio, post, LD, LI, LJ = LB
     scratch, rows, alive, n_alive, tmp = work
     swap = V.swap
     n_workers = scratch.shape[0]
@@ -670,7 +739,7 @@ def _frame_interleaved(out, va, seen, classified, sht, row_cols, slabs, X, TA, V
             for wkr in prange(n_workers):
                 for r in range(wkr, region[2], n_workers):
                     factor_row(I_cur, att_I, origin, window, region, post, F, r)
-        L = LightArgs(T, F, i[_LY], i[_LX], i[_FB0], i[_FA0], f[_LFY], f[_LFX], LD, LI)
+        L = LightArgs(T, F, i[_LY], i[_LX], i[_FB0], i[_FA0], f[_LFY], f[_LFX], LD, LI, LJ)
         n_tiles = (sl.hi - sl.lo + TILE - 1) // TILE
         for wkr in prange(n_workers):
             for t in range(wkr, n_tiles, n_workers):
@@ -684,12 +753,12 @@ def _frame_interleaved(out, va, seen, classified, sht, row_cols, slabs, X, TA, V
                 end_row(T, I_cur, att_T, att_I, origin, window, r, indirect)
 
 
-def _light_arg(arr, like=None):
+def _light_arg(arr, like=None, dims: int = 3):
     """A light-volume channel for the compiled loops: float16 as its bits; a missing one as a
-    dummy of ``like``'s dtype, so that the pair has one of two types (one compiled kernel
-    each)."""
+    dummy (``dims`` axes) of ``like``'s dtype, so that the pair has one of two types (one
+    compiled kernel each)."""
     if arr is None:
-        return DUMMY3 if like is None else np.zeros((1, 1, 1), dtype=like.dtype)
+        return np.zeros((1,) * dims, dtype=np.float32 if like is None else like.dtype)
     return arr.view(np.uint16) if arr.dtype == np.float16 else arr
 
 
@@ -737,6 +806,7 @@ def _view_args(vol, terms: ViewTerms, model: SlabModel, light: int) -> ViewArgs:
         rho=f(model.rho),
         ratio=f(model.sigma_i_ratio),
         et=f(0.0 if model.from_behind else model.early_termination),
+        field=model.indirect is LIGHT_FIELD_EMISSION,
     )
 
 
@@ -872,6 +942,7 @@ def composite_fused(
     V = _view_args(vol, terms, model, light)
     LD = _light_arg(terms.light.get("depth") if terms.light else None)
     LI = _light_arg(terms.light.get("indirect") if terms.light else None, LD)
+    LJ = _light_arg(terms.light.get("light_rgb") if terms.light else None, dims=4)
     SI, SF = slab_table(vol, terms, kappa, plane, model, light_plane if buffers else None)
     order = np.arange(kappa.size - 1, -1, -1) if model.from_behind else np.arange(kappa.size)
     src = _source(vol, terms, V.shaded)
@@ -883,11 +954,13 @@ def composite_fused(
         for part in tqdm(parts, desc="slices", disable=not progress, leave=False):
             slabs = Slabs(SI, SF, part)
             if buffers is None:
-                L = LightArgs(DUMMY2, DUMMY2, *(np.int64(0),) * 4, *(np.float32(0),) * 2, LD, LI)
+                L = LightArgs(
+                    DUMMY2, DUMMY2, *(np.int64(0),) * 4, *(np.float32(0),) * 2, LD, LI, LJ
+                )
                 _frame_tiles(out, *src, vol.row_cols, slabs, X, TA, V, L, work)
             else:
                 att_T, att_I, F = buffers.planes()
                 LB = (buffers.T, buffers.I_cur, att_T, att_I, F, buffers.neg_ds, buffers.ratio)
-                LB += (bool(buffers.post), LD, LI)
+                LB += (bool(buffers.post), LD, LI, LJ)
                 _frame_interleaved(out, *src, vol.row_cols, slabs, X, TA, V, LB, work)
     return out

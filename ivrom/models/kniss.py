@@ -74,7 +74,7 @@ MODEL = Model(
     citation="Kniss et al. 2003, §4",
     subject="Kniss et al.'s forward-scattered light",
     indirect_model=True,
-    fused=False,
+    fused=True,
     settings=(CONE_DEG, FORWARD),
     light_field=light_field,
 )
