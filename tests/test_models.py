@@ -210,10 +210,11 @@ def test_alternatives_stay_within_the_incident_energy(model, light):
     assert img.max() <= energy_bound(scene, model) * (1 + 1e-5)
 
 
-@pytest.mark.parametrize("model", ["kniss", "oz"])
-def test_alternatives_render_with_the_numpy_engine(model):
+@pytest.mark.parametrize(("model", "engine"), [("kniss", "fused"), ("oz", "numpy")])
+def test_alternatives_render_on_the_engine_that_carries_them(model, engine):
+    # kniss is a light field, which the fused loops composite; oz's own emission is NumPy's.
     scene = _slab("ivrom.engine='fused'")
-    assert engine_for(scene, model).name == "numpy"
+    assert engine_for(scene, model).name == engine
     assert engine_for(scene, "ivrom").name == "fused"
 
 
