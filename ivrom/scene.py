@@ -43,6 +43,7 @@ __all__ = [
     "Transfer",
     "VolumeSpec",
     "builtin_scenes",
+    "flat_key",
     "load_scene",
     "parse_override",
     "scene_from_dict",
@@ -471,17 +472,16 @@ def _model_tables(raw: dict[str, Any]) -> dict[str, Any]:
     out = {k: v for k, v in raw.items() if not (k in REGISTRY and isinstance(v, dict))}
     for name, sub in raw.items():
         if name not in out:
-            model = REGISTRY[name]
-            keys = {st.name: model.key(st) for st in model.settings}
             for key, value in sub.items():
-                if key not in keys:
-                    hint = _suggestion(key, keys)
-                    raise InputError(f"scene: unknown key ivrom.{name}.{key}{hint}")
-                if keys[key] in out:
+                try:
+                    flat = _model_setting_key(name, key)
+                except InputError as e:
+                    raise InputError(f"scene: {e}") from None
+                if flat in out:
                     raise InputError(
-                        f"scene: ivrom.{keys[key]} is set twice (also as ivrom.{name}.{key})"
+                        f"scene: ivrom.{flat} is set twice (also as ivrom.{name}.{key})"
                     )
-                out[keys[key]] = value
+                out[flat] = value
     return out
 
 
@@ -672,9 +672,10 @@ def parse_override(item: str) -> tuple[list[str], Any]:
         # TOML would read a second line as another key (or cut the value): refuse, never trim.
         raise InputError(f"--set {item!r}: a value must be one line (no newline or NUL)")
     key, value = item.split("=", 1)
-    path = [p.strip() for p in key.strip().split(".")]
-    if len(path) == 3 and path[0] == "ivrom" and path[1] in REGISTRY and path[2]:
-        path = ["ivrom", _model_setting_key(item, path[1], path[2])]
+    try:
+        path = [p.strip() for p in flat_key(key).strip().split(".")]
+    except InputError as e:
+        raise InputError(f"--set {item!r}: {e}") from None
     if len(path) != 2 or not all(path):
         raise InputError(
             f"--set {item!r}: KEY must be TABLE.KEY (or ivrom.MODEL.SETTING), e.g. ivrom.w_direct"
@@ -688,15 +689,29 @@ def parse_override(item: str) -> tuple[list[str], Any]:
     return path, parsed
 
 
-def _model_setting_key(item: str, name: str, setting: str) -> str:
+def flat_key(key: str) -> str:
+    """A dotted scene key as ``TABLE.KEY``: a model's setting named as in its table,
+    ``ivrom.kniss.cone_deg``, becomes its flat key ``ivrom.kniss_cone_deg`` (as a scene's
+    ``[ivrom.<model>]`` reads, :func:`_model_tables`); any other key comes back as it is.
+
+    Raises
+    ------
+    InputError
+        ``unknown key ivrom.kniss.cone (did you mean cone_deg?)``.
+    """
+    parts = [p.strip() for p in key.strip().split(".")]
+    if len(parts) == 3 and parts[0] == "ivrom" and parts[1] in REGISTRY and parts[2]:
+        return f"ivrom.{_model_setting_key(parts[1], parts[2])}"
+    return key
+
+
+def _model_setting_key(name: str, setting: str) -> str:
     """The flat ``[ivrom]`` key of model ``name``'s setting ``setting`` (``kniss``, ``cone_deg``
-    → ``kniss_cone_deg``), as :func:`_model_tables` reads a scene's ``[ivrom.<model>]``."""
+    → ``kniss_cone_deg``); an unknown setting names the closest."""
     model = REGISTRY[name]
     keys = {st.name: model.key(st) for st in model.settings}
     if setting not in keys:
-        raise InputError(
-            f"--set {item!r}: unknown key ivrom.{name}.{setting}{_suggestion(setting, keys)}"
-        )
+        raise InputError(f"unknown key ivrom.{name}.{setting}{_suggestion(setting, keys)}")
     return keys[setting]
 
 

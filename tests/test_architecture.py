@@ -316,7 +316,7 @@ NOT_A_MODEL = {
     ("ivrom/compositing.py", "'indirect' in vals"),
     # The scene format's [ivrom] table.
     ("ivrom/scene.py", "table == 'ivrom'"),
-    ("ivrom/scene.py", "path[0] == 'ivrom'"),
+    ("ivrom/scene.py", "parts[0] == 'ivrom'"),
     # The bench's renderers: IVROM against its peers.
     ("experiments/performance/bench.py", "p['renderer'] == 'ivrom'"),
 }

@@ -26,6 +26,7 @@ from experiments.performance.bench import (
     validate_bench_json,
 )
 from ivrom.cli import main
+from ivrom.models import REGISTRY
 from reference.context import ReferenceContext
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -83,8 +84,6 @@ def test_tiny_bench_writes_valid_json_and_plots(tiny_bench):
     fr = on_disk["frames"]
     assert set(fr["frame_s"]) == set(PAPER_MODELS)
     assert set(fr["levels"]) >= {"1-fused", "1-numpy", "2-numpy", "4-numpy"}
-    from ivrom.models import REGISTRY
-
     assert set(fr["numpy_only_frame_s"]) == {n for n, m in REGISTRY.items() if not m.fused}
     # The tiny preset measures every target its sections give but judges none.
     entries = {t["key"]: t for t in on_disk["targets"]}

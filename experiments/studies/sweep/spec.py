@@ -210,17 +210,13 @@ def _scene_keys() -> dict[str, set[str]]:
 
 
 def _flat_key(key: str, where: str) -> str:
-    """``key`` as ``TABLE.KEY``: a model's setting named as in its table
-    (``ivrom.kniss.cone_deg``) becomes its flat key (``ivrom.kniss_cone_deg``), as ``--set``
-    reads it."""
-    if key.count(".") != 2:
-        return key
-    from ivrom.scene import parse_override
+    """:func:`ivrom.scene.flat_key`, its error naming the sweep file's axis."""
+    from ivrom.scene import flat_key
 
     try:
-        return ".".join(parse_override(f"{key}=0")[0])
+        return flat_key(key)
     except InputError as e:
-        raise InputError(f"{where}: axis {key!r}: {str(e).split(': ', 1)[-1]}") from None
+        raise InputError(f"{where}: axis {key!r}: {e}") from None
 
 
 def _check_key(key: str, where: str) -> tuple[str, str]:
