@@ -550,7 +550,7 @@ def _extrapolated_pads(t: np.ndarray) -> tuple[np.ndarray, ...]:
     columns, corners included, ``(nk, nj + 2)``."""
 
     def f32(a: np.ndarray) -> np.ndarray:
-        return as_float32(np.ascontiguousarray(a), signed=False).astype(np.float32, copy=False)
+        return as_float32(np.ascontiguousarray(a), signed=False)
 
     def beyond(first: np.ndarray, second: np.ndarray | None) -> np.ndarray:
         return first if second is None else 2 * first - second
